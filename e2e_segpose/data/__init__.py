@@ -1,0 +1,1 @@
+"""Data: BOP-format I/O, synthetic scenes, rendering, augmentation and grid targets."""

@@ -1,0 +1,1 @@
+"""The two-stream segmentation-driven pose network."""

@@ -1,0 +1,1 @@
+"""Differentiable layers (installed as ``e2e_segpose.layers``)."""

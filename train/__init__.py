@@ -1,0 +1,1 @@
+"""Training modes and recipes (installed as ``e2e_segpose.train``)."""
