@@ -1,0 +1,42 @@
+import pytest
+
+from e2e_segpose.train.baseline import step_decay
+from e2e_segpose.train.recipe import OptimConfig, Recipe, load_recipe
+
+
+def test_paper_defaults():
+    r = Recipe()
+    assert (r.data.input_width, r.data.input_height) == (608, 608)
+    assert r.optim.lr == 1e-3 and r.optim.momentum == 0.9 and r.optim.weight_decay == 5e-4 and r.optim.batch_size == 8
+
+
+def test_step_decay_divides_by_ten_at_50_75_90_percent():
+    lr = step_decay(OptimConfig(epochs=300))
+    assert lr(0) == pytest.approx(1e-3) and lr(149) == pytest.approx(1e-3)
+    assert lr(150) == pytest.approx(1e-4) and lr(224) == pytest.approx(1e-4)
+    assert lr(225) == pytest.approx(1e-5)
+    assert lr(270) == pytest.approx(1e-6) and lr(299) == pytest.approx(1e-6)
+
+
+@pytest.mark.parametrize("name, epochs, backbone", [("lmo", 300, "darknet53"), ("ycbv", 30, "darknet53"), ("demo", None, "tiny")])
+def test_shipped_recipes_load(name, epochs, backbone):
+    r = load_recipe(name)
+    assert r.model.backbone == backbone
+    if epochs is not None:
+        assert r.optim.epochs == epochs and (r.data.input_width, r.data.input_height) == (608, 608)
+    assert Recipe.from_dict(r.to_dict()) == r
+
+
+def test_unknown_keys_and_bad_sizes_are_errors(tmp_path):
+    with pytest.raises(ValueError, match="lrr"):
+        Recipe.from_dict({"optim": {"lrr": 1.0}})
+    with pytest.raises(ValueError, match="unknown table"):
+        Recipe.from_dict({"optimiser": {}})
+    with pytest.raises(ValueError, match="input_width"):
+        Recipe.from_dict({"data": {"input_width": 600}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[optim\nlr = ")
+    with pytest.raises(ValueError, match="bad.toml"):
+        load_recipe(bad)
+    with pytest.raises(FileNotFoundError, match="nope"):
+        load_recipe("nope")

@@ -1,0 +1,137 @@
+"""Baseline (paper-faithful) training: SegPoseNet with L = L_seg + beta L_pos + gamma L_conf.
+
+The recipe (Sec. 4 of Hu et al. 2019): SGD with momentum 0.9 and weight decay 5e-4, learning
+rate 1e-3 divided by 10 after 50 %, 75 % and 90 % of the epochs, batches of 8, the usual
+augmentations plus random erasing. Median-frequency class weights are computed once from the
+training set's grid labels and stored in the checkpoint (and ``class_weights.json``).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from e2e_segpose.data.bop import BopDataset
+from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_weights
+from e2e_segpose.losses import SegPoseLoss
+from e2e_segpose.model import SegPoseNet
+from e2e_segpose.objects import ObjectModel
+from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
+from e2e_segpose.train.loop import TrainingRun, fit
+from e2e_segpose.train.recipe import OptimConfig, Recipe
+
+__all__ = ["train_baseline", "step_decay", "select_device", "epoch_loader", "object_records", "training_class_weights"]
+
+
+def select_device(device: str | None = None) -> torch.device:
+    """``device`` if given, else CUDA when available, else CPU."""
+    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
+def step_decay(optim: OptimConfig) -> Callable[[int], float]:
+    """The paper's schedule: ``lr * lr_factor ** (number of milestones passed)``."""
+    milestones = optim.milestone_epochs()
+    return lambda epoch: optim.lr * optim.lr_factor ** sum(epoch >= m for m in milestones)
+
+
+def object_records(objects: Sequence[ObjectModel]) -> list[dict[str, object]]:
+    """``[{"obj_id", "name", "symmetric", "diameter"}]`` in class order, as stored in checkpoints."""
+    return [{"obj_id": o.obj_id, "name": o.name, "symmetric": o.symmetric, "diameter": o.diameter} for o in objects]
+
+
+def training_class_weights(dataset: TrainingSet, cache: Path) -> torch.Tensor:
+    """Median-frequency weights ``(K+1,)`` from the (un-augmented) training images, cached in ``cache``."""
+    names = [o.name for o in dataset.objects]
+    if cache.is_file():
+        stored = json.loads(cache.read_text())
+        if stored.get("objects") == names:
+            return torch.tensor(stored["weights"], dtype=torch.float32)
+    frequencies = class_pixel_frequencies(
+        (dataset.prepare_unaugmented(i) for i in tqdm(range(len(dataset)), desc="class frequencies", leave=False)),
+        dataset.objects,
+    )
+    weights = median_frequency_weights(frequencies)
+    cache.write_text(json.dumps({"objects": names, "frequencies": np.asarray(frequencies).tolist(), "weights": np.asarray(weights).tolist()}, indent=2))
+    return torch.as_tensor(np.asarray(weights), dtype=torch.float32)
+
+
+def epoch_loader(dataset: TrainingSet, recipe: Recipe) -> Callable[[int], torch.utils.data.DataLoader]:
+    """``epoch -> DataLoader`` with the epoch's augmentation seed and a seeded shuffle."""
+
+    def make(epoch: int) -> torch.utils.data.DataLoader:
+        dataset.epoch = epoch
+        generator = torch.Generator().manual_seed(recipe.seed * 100_003 + epoch)
+        return torch.utils.data.DataLoader(
+            dataset,
+            batch_size=recipe.optim.batch_size,
+            shuffle=True,
+            drop_last=len(dataset) >= recipe.optim.batch_size,
+            generator=generator,
+            collate_fn=collate,
+            num_workers=recipe.optim.num_workers,
+        )
+
+    return make
+
+
+def train_baseline(
+    recipe: Recipe,
+    data_root: str | Path,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    device: str | None = None,
+) -> list[dict[str, float]]:
+    """Train a ``SegPoseNet`` on the BOP split ``data_root/<recipe.data.split>``; returns the history.
+
+    Writes ``checkpoint.pt``, ``history.csv``, ``loss.png``, ``recipe.json`` and
+    ``class_weights.json`` in ``out_dir`` (see :mod:`train.loop`).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(recipe.seed)
+    samples = BopDataset(data_root, recipe.data.split)
+    objects = samples.objects
+    if len(samples) == 0:
+        raise ValueError(f"no training images in {Path(data_root) / recipe.data.split}")
+    bad = [o.name for o in objects if o.num_keypoints != recipe.model.num_keypoints]
+    if bad:
+        raise ValueError(f"objects {bad} do not have recipe [model] num_keypoints = {recipe.model.num_keypoints} keypoints")
+    dataset = TrainingSet(samples, objects, recipe)
+    (out_dir / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
+    class_weights = training_class_weights(dataset, out_dir / "class_weights.json")
+
+    dev = select_device(device)
+    model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone).to(dev)
+    criterion = SegPoseLoss(class_weights.to(dev), beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau, focal_gamma=recipe.loss.focal_gamma)
+    optimizer = torch.optim.SGD(model.parameters(), lr=recipe.optim.lr, momentum=recipe.optim.momentum, weight_decay=recipe.optim.weight_decay)
+
+    def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
+        batch = batch.to(dev)
+        return criterion(model(batch.images), batch.cls, batch.kp2d)
+
+    run = TrainingRun(
+        model=model,
+        optimizer=optimizer,
+        lr_at=step_decay(recipe.optim),
+        epochs=recipe.optim.epochs,
+        out_dir=out_dir,
+        recipe=recipe.to_dict(),
+        objects=object_records(objects),
+        extra={"class_weights": class_weights.tolist(), "camera": _first_camera(samples)},
+        grad_clip=recipe.optim.grad_clip,
+        seed=recipe.seed,
+        title=f"train {recipe.name}",
+    )
+    return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
+
+
+def _first_camera(samples: BopDataset) -> dict[str, object]:
+    """The first image's camera and size, kept so ``segpose predict`` has a default camera."""
+    sample = samples[0]
+    return {"K": np.asarray(sample.K, dtype=np.float64).tolist(), "width": sample.size[0], "height": sample.size[1]}

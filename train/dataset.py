@@ -1,0 +1,96 @@
+"""The training set: BOP samples, resized to the recipe's input, augmented, with grid targets."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from e2e_segpose.data.augment import Augmenter
+from e2e_segpose.data.resize import resize_sample
+from e2e_segpose.data.sample import Sample
+from e2e_segpose.data.targets import make_grid_targets
+from e2e_segpose.data.tensors import image_to_tensor
+from e2e_segpose.objects import ObjectModel
+from e2e_segpose.train.recipe import Recipe
+
+__all__ = ["TrainingSet", "TrainingBatch", "collate"]
+
+
+@dataclass
+class TrainingBatch:
+    """A batch for the losses.
+
+    Attributes:
+        images: ``(B, 3, H, W)`` float32 in [0, 1].
+        cls: ``(B, S_h, S_w)`` int64 cell labels (0 = background).
+        instance: ``(B, S_h, S_w)`` int64 instance index per cell (-1 = background).
+        kp2d: ``(B, S_h, S_w, N, 2)`` float32 target keypoints in regression units.
+        K: ``(B, 3, 3)`` float64 cameras at the input resolution.
+        indices: ``(B,)`` int64 dataset indices.
+    """
+
+    images: torch.Tensor
+    cls: torch.Tensor
+    instance: torch.Tensor
+    kp2d: torch.Tensor
+    K: torch.Tensor
+    indices: torch.Tensor
+
+    def to(self, device: torch.device | str) -> "TrainingBatch":
+        return TrainingBatch(*(getattr(self, f).to(device) for f in ("images", "cls", "instance", "kp2d", "K", "indices")))
+
+
+class TrainingSet(torch.utils.data.Dataset):
+    """Wraps a sequence of samples (e.g. a ``BopDataset``) for training.
+
+    Item ``i`` of epoch ``e`` is augmented with ``np.random.default_rng([seed, e, i])``, so a run
+    is reproducible for a seed and a resumed run sees the same data as an uninterrupted one.
+    """
+
+    def __init__(self, samples: Sequence[Sample], objects: Sequence[ObjectModel], recipe: Recipe, augment: bool = True):
+        self.samples = samples
+        self.objects = list(objects)
+        self.recipe = recipe
+        self.augmenter = Augmenter(recipe.augment) if augment else None
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def prepare_unaugmented(self, index: int) -> Sample:
+        """Sample ``index`` checked against the recipe's image size and resized to the input size."""
+        sample = self.samples[index]
+        data = self.recipe.data
+        if sample.size != (data.image_width, data.image_height):
+            raise ValueError(
+                f"image {sample.scene_id}/{sample.im_id} is {sample.size[0]}x{sample.size[1]}, "
+                f"the recipe expects {data.image_width}x{data.image_height} ([data] image_width/height)"
+            )
+        return resize_sample(sample, data.input_width, data.input_height)
+
+    def prepare(self, index: int) -> Sample:
+        """:meth:`prepare_unaugmented`, then augmented with the item's seeded generator (if enabled)."""
+        sample = self.prepare_unaugmented(index)
+        if self.augmenter is not None:
+            sample = self.augmenter(sample, np.random.default_rng([self.recipe.seed, self.epoch, index]))
+        return sample
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        sample = self.prepare(index)
+        targets = make_grid_targets(sample, self.objects)
+        return {
+            "images": image_to_tensor(sample.image),
+            "cls": torch.from_numpy(targets.cls),
+            "instance": torch.from_numpy(targets.instance),
+            "kp2d": torch.from_numpy(targets.kp2d),
+            "K": torch.from_numpy(np.asarray(sample.K, dtype=np.float64)),
+            "indices": torch.tensor(index),
+        }
+
+
+def collate(items: list[dict[str, torch.Tensor]]) -> TrainingBatch:
+    """Stack items of :class:`TrainingSet` into a :class:`TrainingBatch`."""
+    return TrainingBatch(**{key: torch.stack([item[key] for item in items]) for key in items[0]})
