@@ -161,8 +161,24 @@ def _project_keypoints(sample: Sample, index: np.ndarray, keypoints: np.ndarray)
     cam = transform_points(R, t, keypoints)
     behind = (cam[..., 2] <= 0).any(axis=1)
     if behind.any():
-        raise ValueError(f"sample.instances[{index[behind.argmax()]}] has keypoints at or behind the camera (depth <= 0)")
+        first = index[behind.argmax()]
+        raise ValueError(f"sample.instances[{first}] has keypoints at or behind the camera (depth <= 0)")
     return project(cam, np.asarray(sample.K, dtype=np.float64))
+
+
+def _cell_owners(masks: np.ndarray, stride: int, min_coverage: float) -> tuple[np.ndarray, np.ndarray]:
+    """The majority rule on visible masks ``(I, H, W)``.
+
+    Returns:
+        ``foreground (S_h, S_w)`` bool (union coverage >= ``min_coverage``) and ``winner (S_h, S_w)``
+        int64, the position in ``masks`` of the instance owning most of each cell's pixels.
+    """
+    num, h, w = masks.shape
+    s_h, s_w = h // stride, w // stride
+    counts = masks.reshape(num, s_h, stride, s_w, stride).sum(axis=(2, 4))  # (I, S_h, S_w)
+    covered = masks.any(axis=0).reshape(s_h, stride, s_w, stride).sum(axis=(1, 3))  # (S_h, S_w)
+    winner = counts.argmax(axis=0) if num else np.zeros((s_h, s_w), dtype=np.int64)
+    return covered >= min_coverage * stride * stride, winner
 
 
 def make_grid_targets(
@@ -187,7 +203,8 @@ def make_grid_targets(
 
     Raises:
         ValueError: bad image size or mask shape, ``stride`` / ``min_coverage`` out of range,
-            duplicate ``obj_id`` or differing keypoint counts in ``objects``, bad ``sample.K``,
+            empty ``objects``, duplicate ``obj_id`` or differing keypoint counts in ``objects``,
+            bad ``sample.K``,
             or a labelled instance with keypoints behind the camera.
     """
     if len(objects) == 0:
@@ -196,8 +213,9 @@ def make_grid_targets(
         raise ValueError(f"stride must be a positive integer, got {stride}")
     if not 0.0 < min_coverage <= 1.0:
         raise ValueError(f"min_coverage must be in (0, 1], got {min_coverage}")
-    if len({o.num_keypoints for o in objects}) > 1:
-        raise ValueError(f"objects must all have the same number of keypoints, got {[o.num_keypoints for o in objects]}")
+    num_kps = [o.num_keypoints for o in objects]
+    if len(set(num_kps)) > 1:
+        raise ValueError(f"objects must all have the same number of keypoints, got {num_kps}")
     if np.shape(sample.K) != (3, 3):
         raise ValueError(f"sample.K must have shape (3, 3), got {np.shape(sample.K)}")
     stride = int(stride)
@@ -206,13 +224,8 @@ def make_grid_targets(
         raise ValueError(f"sample.image size {w}x{h} is not a multiple of the stride {stride}")
     classes = _class_of_obj_id(objects)
     masks, index, labels = _known_masks(sample, classes)
-    s_h, s_w = h // stride, w // stride
-    n = objects[0].num_keypoints
-
-    counts = masks.reshape(len(masks), s_h, stride, s_w, stride).sum(axis=(2, 4))  # (I, S_h, S_w)
-    covered = masks.any(axis=0).reshape(s_h, stride, s_w, stride).sum(axis=(1, 3))  # (S_h, S_w)
-    foreground = covered >= min_coverage * stride * stride
-    winner = counts.argmax(axis=0) if len(masks) else np.zeros((s_h, s_w), dtype=np.int64)  # (S_h, S_w)
+    foreground, winner = _cell_owners(masks, stride, min_coverage)
+    n = num_kps[0]
 
     used = np.unique(winner[foreground])  # instances that label at least one cell
     pixels = np.zeros((len(masks), n, 2))
