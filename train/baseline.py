@@ -21,27 +21,18 @@ from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_w
 from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.pipeline import object_records, select_device
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
-__all__ = ["train_baseline", "step_decay", "select_device", "epoch_loader", "object_records", "training_class_weights"]
-
-
-def select_device(device: str | None = None) -> torch.device:
-    """``device`` if given, else CUDA when available, else CPU."""
-    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+__all__ = ["train_baseline", "step_decay", "epoch_loader", "training_class_weights"]
 
 
 def step_decay(optim: OptimConfig) -> Callable[[int], float]:
     """The paper's schedule: ``lr * lr_factor ** (number of milestones passed)``."""
     milestones = optim.milestone_epochs()
     return lambda epoch: optim.lr * optim.lr_factor ** sum(epoch >= m for m in milestones)
-
-
-def object_records(objects: Sequence[ObjectModel]) -> list[dict[str, object]]:
-    """``[{"obj_id", "name", "symmetric", "diameter"}]`` in class order, as stored in checkpoints."""
-    return [{"obj_id": o.obj_id, "name": o.name, "symmetric": o.symmetric, "diameter": o.diameter} for o in objects]
 
 
 def training_class_weights(dataset: TrainingSet, cache: Path) -> torch.Tensor:

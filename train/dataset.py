@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from e2e_segpose.data.augment import Augmenter
+from e2e_segpose.data.checks import check_image_size
 from e2e_segpose.data.resize import resize_sample
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.data.targets import make_grid_targets
@@ -62,13 +63,8 @@ class TrainingSet(torch.utils.data.Dataset):
 
     def prepare_unaugmented(self, index: int) -> Sample:
         """Sample ``index`` checked against the recipe's image size and resized to the input size."""
-        sample = self.samples[index]
         data = self.recipe.data
-        if sample.size != (data.image_width, data.image_height):
-            raise ValueError(
-                f"image {sample.scene_id}/{sample.im_id} is {sample.size[0]}x{sample.size[1]}, "
-                f"the recipe expects {data.image_width}x{data.image_height} ([data] image_width/height)"
-            )
+        sample = check_image_size(self.samples[index], (data.image_width, data.image_height))
         return resize_sample(sample, data.input_width, data.input_height)
 
     def prepare(self, index: int) -> Sample:

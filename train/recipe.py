@@ -5,7 +5,8 @@ Hu et al. 2019 and ``DESIGN.md``):
 
 ```toml
 [model]    backbone = "darknet53", num_keypoints = 8
-[data]     input_width = 608, input_height = 608, split = "train", image_width = 640, image_height = 480
+[data]     input_width = 608, input_height = 608, split = "train", image_width = 640, image_height = 480,
+           symmetric_ids = [10, 11]   (optional: overrides the symmetries of models_info.json)
 [optim]    epochs = 300, batch_size = 8, lr = 1e-3, momentum = 0.9, weight_decay = 5e-4,
            lr_milestones = [0.5, 0.75, 0.9], lr_factor = 0.1, grad_clip = 0.0, num_workers = 0
 [loss]     beta = 1.0, gamma = 1.0, tau = 2.0, focal_gamma = 2.0   (the paper gives no values; ours)
@@ -43,8 +44,11 @@ class DataConfig:
     image_width: int = 640
     image_height: int = 480
     split: str = "train"
+    symmetric_ids: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.symmetric_ids is not None:
+            object.__setattr__(self, "symmetric_ids", tuple(int(i) for i in self.symmetric_ids))
         for name in ("input_width", "input_height"):
             value = getattr(self, name)
             if value <= 0 or value % 32:
@@ -103,6 +107,10 @@ class Recipe:
         """Plain-dict form (TOML/JSON-serialisable; stored in checkpoints)."""
         out = asdict(self)
         out["optim"]["lr_milestones"] = list(self.optim.lr_milestones)
+        if self.data.symmetric_ids is not None:
+            out["data"]["symmetric_ids"] = list(self.data.symmetric_ids)
+        else:
+            del out["data"]["symmetric_ids"]
         return out
 
     @classmethod

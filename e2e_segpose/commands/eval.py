@@ -1,0 +1,48 @@
+"""``segpose eval CKPT --data DIR [--split test] --out DIR``: per-object tables for each strategy."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("eval", help="REP-5px / ADD-0.1d tables for each fusion strategy")
+    parser.add_argument("checkpoint", help="checkpoint.pt written by segpose train / finetune")
+    parser.add_argument("--data", required=True, help="BOP dataset root")
+    parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
+    parser.add_argument("--out", required=True, help="folder for the tables and timings")
+    parser.add_argument("--strategies", default="NF,HC,B-10,oracle", help="comma-separated (default: NF,HC,B-10,oracle)")
+    parser.add_argument("--single-instance", action="store_true", help="one instance per class (the authors' fusion)")
+    parser.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
+    parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.checks import SizeCheckedSamples
+    from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.pipeline import load_trained, select_device
+
+    device = select_device(args.device)
+    dataset = BopDataset(args.data, args.split)
+    trained = load_trained(args.checkpoint, dataset.objects, device=str(device))
+    samples = SizeCheckedSamples(dataset, trained.image_size, args.max_images)
+    evaluation = evaluate(
+        trained.network,
+        samples,
+        trained.objects,
+        input_size=trained.input_size,
+        strategies=[s.strip() for s in args.strategies.split(",") if s.strip()],
+        device=device,
+        seed=args.seed,
+        single_instance=args.single_instance,
+    )
+    summary = write_report(evaluation, args.out)
+    print((Path(args.out) / "summary.md").read_text())
+    print(f"network {summary['timings']['network_ms_per_image_mean']:.1f} ms/image; tables in {args.out}")
+    return 0
+

@@ -1,0 +1,193 @@
+"""Model x dataset -> per-object REP-5px / ADD-0.1d tables for each fusion strategy, and timings.
+
+For every test image: resize it to the network input, run the network once (timed), then run
+each fusion strategy on the same output (timed). Estimates are matched to the ground-truth
+instances of the same object greedily, each ground-truth instance (in annotation order) taking
+the unused estimate with the lowest ADD (ADD-S for symmetric objects); a ground-truth instance
+left without an estimate counts as a failure. Instances of objects the network does not know
+are not evaluated. The errors are measured in the original image (its camera ``K``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from e2e_segpose.data.resize import resize_sample
+from e2e_segpose.data.sample import Sample
+from e2e_segpose.data.tensors import image_to_tensor
+from e2e_segpose.fusion import FusionConfig, PoseEstimate, estimate_poses, parse_strategy
+from e2e_segpose.metrics import InstanceResult, evaluate_instance, results_table, write_table_csv, write_table_markdown
+from e2e_segpose.model import SegPoseNet, SegPoseOutput
+from e2e_segpose.objects import ObjectModel
+
+__all__ = ["StrategyResults", "Evaluation", "evaluate", "match_estimates", "write_report", "DEFAULT_STRATEGIES"]
+
+DEFAULT_STRATEGIES = ("NF", "HC", "B-10", "oracle")
+"""The paper's Table 4 strategies."""
+
+
+@dataclass
+class StrategyResults:
+    """Per-instance errors and fusion time of one strategy."""
+
+    results: list[InstanceResult] = field(default_factory=list)
+    fusion_seconds: float = 0.0
+    poses: int = 0
+
+    @property
+    def fusion_ms_per_object(self) -> float:
+        """Fusion wall time per estimated pose, milliseconds."""
+        return 1000.0 * self.fusion_seconds / max(self.poses, 1)
+
+
+@dataclass
+class Evaluation:
+    """What :func:`evaluate` measured."""
+
+    objects: list[ObjectModel]
+    strategies: dict[str, StrategyResults]
+    network_ms: list[float] = field(default_factory=list)
+    images: int = 0
+
+
+def _synchronise(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def match_estimates(sample: Sample, estimates: Sequence[PoseEstimate], objects: Sequence[ObjectModel]) -> list[InstanceResult]:
+    """Errors of every known ground-truth instance of ``sample`` against ``estimates`` (see module doc)."""
+    by_id = {o.obj_id: o for o in objects}
+    unused = list(estimates)
+    results = []
+    for inst in sample.instances:
+        model = by_id.get(inst.obj_id)
+        if model is None:
+            continue
+        candidates = [(evaluate_instance(model, inst.R, inst.t, sample.K, e.R, e.t), e) for e in unused if e.obj_id == inst.obj_id]
+        if candidates:
+            best, chosen = min(candidates, key=lambda pair: pair[0].add_m)
+            unused.remove(chosen)
+            results.append(best)
+        else:
+            results.append(evaluate_instance(model, inst.R, inst.t, sample.K))
+    return results
+
+
+def evaluate(
+    model: SegPoseNet,
+    samples: Sequence[Sample],
+    objects: Sequence[ObjectModel],
+    *,
+    input_size: tuple[int, int],
+    strategies: Sequence[str] = DEFAULT_STRATEGIES,
+    device: torch.device | str = "cpu",
+    seed: int = 0,
+    config: FusionConfig | None = None,
+    single_instance: bool = False,
+) -> Evaluation:
+    """Run ``model`` on every sample and score each fusion strategy.
+
+    Args:
+        model: network whose classes are ``objects`` in order.
+        samples: test images with ground truth (e.g. a ``BopDataset``).
+        objects: the network's objects, in class order.
+        input_size: network input ``(W, H)``; images are resized to it.
+        strategies: fusion strategies (``parse_strategy`` names).
+        device: where the network runs; fusion runs on the CPU.
+        seed: RANSAC seed.
+        config: fusion thresholds (default: the authors').
+        single_instance: at most one instance per class (the authors' setting).
+    """
+    names = [str(parse_strategy(s)) for s in strategies]
+    if len(set(names)) != len(names):
+        raise ValueError(f"strategies: duplicates in {list(strategies)}")
+    device = torch.device(device)
+    model = model.to(device).eval()
+    keypoints_3d = np.stack([o.keypoints for o in objects])
+    obj_ids = [o.obj_id for o in objects]
+    evaluation = Evaluation(objects=list(objects), strategies={name: StrategyResults() for name in names})
+    for sample in tqdm(samples, desc="evaluate", dynamic_ncols=True):
+        small = resize_sample(sample, *input_size)
+        image = image_to_tensor(small.image)[None].to(device)
+        with torch.no_grad():
+            _synchronise(device)
+            tic = time.perf_counter()
+            output = model(image)
+            _synchronise(device)
+            evaluation.network_ms.append(1000.0 * (time.perf_counter() - tic))
+        output = SegPoseOutput(output.seg_logits.cpu(), output.kp_offsets.cpu(), output.conf_logits.cpu())
+        for name in names:
+            tic = time.perf_counter()
+            estimates = estimate_poses(
+                output,
+                keypoints_3d,
+                small.K,
+                input_size,
+                name,
+                obj_ids=obj_ids,
+                single_instance=single_instance,
+                ground_truth=[sample.instances] if name == "oracle" else None,
+                seed=seed,
+                config=config,
+            )[0]
+            scores = evaluation.strategies[name]
+            scores.fusion_seconds += time.perf_counter() - tic
+            scores.poses += len(estimates)
+            scores.results.extend(match_estimates(sample, estimates, objects))
+        evaluation.images += 1
+    if evaluation.images == 0:
+        raise ValueError("samples: no test image to evaluate")
+    if not evaluation.strategies[names[0]].results:
+        raise ValueError("the test images hold no instance of the network's objects: do the dataset's objects match the checkpoint's?")
+    return evaluation
+
+
+def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, object]:
+    """Write the tables and timings of ``evaluation`` to ``out_dir``; returns the summary.
+
+    Files: ``table_<strategy>.csv`` / ``.md`` (per-object, as the paper's Tables 1 and 4),
+    ``summary.csv`` / ``summary.md`` (one row per strategy: average REP-5px, ADD-0.1d, fusion ms
+    per object) and ``timings.json`` (network ms per image, fusion ms per object).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = {o.obj_id: o.name for o in evaluation.objects}
+    rows = []
+    for name, scores in evaluation.strategies.items():
+        table = results_table(scores.results, names)
+        slug = name.replace("-", "")
+        write_table_csv(table, out / f"table_{slug}.csv")
+        write_table_markdown(table, out / f"table_{slug}.md")
+        rows.append(
+            {
+                "strategy": name,
+                "REP-5px": round(table.average.rep_5px, 2),
+                "ADD-0.1d": round(table.average.add_01d, 2),
+                "fusion ms/object": round(scores.fusion_ms_per_object, 2),
+                "instances": table.average.instances,
+            }
+        )
+    with (out / "summary.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    header = "| " + " | ".join(rows[0]) + " |\n|" + "---|" * len(rows[0]) + "\n"
+    (out / "summary.md").write_text(header + "".join("| " + " | ".join(str(v) for v in row.values()) + " |\n" for row in rows))
+    timings = {
+        "images": evaluation.images,
+        "network_ms_per_image_mean": float(np.mean(evaluation.network_ms)),
+        "network_ms_per_image_median": float(np.median(evaluation.network_ms)),
+        "fusion_ms_per_object": {row["strategy"]: row["fusion ms/object"] for row in rows},
+    }
+    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+    return {"strategies": rows, "timings": timings}

@@ -1,0 +1,94 @@
+"""Poses for new images from a trained checkpoint, written as JSON and Fig. 3 rows (PNG)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from e2e_segpose.data.resize import resize_intrinsics
+from e2e_segpose.data.tensors import image_to_tensor
+from e2e_segpose.fusion import correspondences, estimate_poses
+from e2e_segpose.model import SegPoseNet, load_checkpoint
+from e2e_segpose.objects import bbox_corners
+from e2e_segpose.visualize import figure_row
+
+__all__ = ["Predictor"]
+
+
+@dataclass
+class Predictor:
+    """A checkpoint ready to predict poses on images of one camera.
+
+    Attributes:
+        network: the trained ``SegPoseNet`` (eval mode).
+        objects: the checkpoint's object records (``obj_id``, ``name``, ``keypoints``...).
+        input_size: network input ``(W, H)``.
+        K: ``(3, 3)`` camera of the images.
+        image_size: ``(W, H)`` the images must have (the camera's).
+        device: where the network runs.
+    """
+
+    network: SegPoseNet
+    objects: list[dict[str, Any]]
+    input_size: tuple[int, int]
+    K: np.ndarray
+    image_size: tuple[int, int]
+    device: torch.device
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | Path, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None, device: str = "cpu"
+    ) -> "Predictor":
+        """Load ``path``; the camera defaults to the training images' (stored in the checkpoint)."""
+        network, meta = load_checkpoint(path, map_location=device)
+        recipe = meta.get("recipe") or {}
+        camera = (meta.get("extra") or {}).get("camera")
+        if K is None:
+            if camera is None:
+                raise ValueError(f"{path} stores no camera: pass one (--camera fx,fy,cx,cy)")
+            K, image_size = np.asarray(camera["K"], dtype=np.float64), (int(camera["width"]), int(camera["height"]))
+        if image_size is None:
+            raise ValueError("image_size: give the (W, H) the camera K refers to")
+        data = recipe["data"]
+        return cls(network.to(device).eval(), list(meta["objects"]), (int(data["input_width"]), int(data["input_height"])), np.asarray(K, dtype=np.float64), tuple(image_size), torch.device(device))
+
+    @property
+    def keypoints_3d(self) -> np.ndarray:
+        """``(K, N, 3)`` keypoints of the classes, metres."""
+        return np.asarray([o["keypoints"] for o in self.objects], dtype=np.float64)
+
+    def predict(self, image: np.ndarray, strategy: str = "B-10", figure: str | Path | None = None, title: str = "") -> list[dict[str, Any]]:
+        """Poses in ``image (H, W, 3)`` uint8 RGB, as JSON-ready dicts; optionally the Fig. 3 row PNG."""
+        import cv2
+
+        h, w = image.shape[:2]
+        if (w, h) != self.image_size:
+            raise ValueError(f"image is {w}x{h}, but the camera is for {self.image_size[0]}x{self.image_size[1]} images")
+        small = cv2.resize(image, self.input_size, interpolation=cv2.INTER_LINEAR)
+        K_small = resize_intrinsics(self.K, self.input_size[0] / w, self.input_size[1] / h)
+        ids = [int(o["obj_id"]) for o in self.objects]
+        with torch.no_grad():
+            output = self.network(image_to_tensor(small)[None].to(self.device))
+        estimates = estimate_poses(output, self.keypoints_3d, K_small, self.input_size, strategy, obj_ids=ids)[0]
+        if figure is not None:
+            with torch.no_grad():
+                selections = correspondences(output, self.keypoints_3d, self.input_size, strategy, obj_ids=ids)[0]
+            labels = output.seg_logits[0].argmax(0).cpu().numpy()
+            outlines = {i: bbox_corners(np.asarray(o["keypoints"])) for i, o in zip(ids, self.objects)}
+            figure_row(small, labels, len(ids) + 1, selections, estimates, outlines, K_small, figure, title=title)
+        names = {int(o["obj_id"]): o["name"] for o in self.objects}
+        return [
+            {"obj_id": e.obj_id, "name": names[e.obj_id], "R": e.R.tolist(), "t": e.t.tolist(), "score": e.score, "correspondences": e.num_correspondences, "inliers": int(len(e.inliers))}
+            for e in estimates
+        ]
+
+
+def write_predictions(predictions: dict[str, Sequence[dict[str, Any]]], path: str | Path) -> None:
+    """Write ``{image name: [pose dicts]}`` as indented JSON."""
+    Path(path).write_text(json.dumps(predictions, indent=2))
