@@ -1,0 +1,356 @@
+"""Training losses of the paper: focal segmentation loss, keypoint position and confidence losses.
+
+``L = L_seg + beta * L_pos + gamma * L_conf`` (DESIGN.md, "The paper's recipe"):
+
+- ``L_seg``: focal loss (Lin et al. 2017) per grid cell, each cell weighted by the
+  median-frequency weight of its target class (Eigen & Fergus 2015; see
+  :func:`median_frequency_weights`).
+- ``L_pos = sum_{c in M} sum_i ||Delta_i(c)||_1`` with ``Delta_i(c) = c + h_i(c) - g_i``: cell
+  centre ``c`` plus predicted offset ``h_i(c)`` minus target keypoint ``g_i``, all in regression
+  units (the input width and height each span 10 units).
+- ``L_conf = sum_{c in M} sum_i |s_i(c) - exp(-tau ||Delta_i(c)||_2)|`` with ``s = sigmoid``; the
+  target ``exp(-tau ||Delta||)`` is computed from the prediction and *detached*, so ``L_conf``
+  trains the confidences only, never the offsets.
+
+``M`` is the set of foreground cells of the target segmentation (class > 0). The regression terms
+are weighted per cell by the median-frequency weight of the cell's object class.
+
+Normalisation (the paper only writes sums): every term is a *weighted mean over cells*,
+``sum_c w_c l_c / sum_c w_c`` -- over all cells of the batch for ``L_seg`` (so with
+``focal_gamma = 0`` it equals ``F.cross_entropy(..., weight=class_weights)``), over the
+foreground cells of the batch for ``L_pos`` and ``L_conf`` (whose per-cell value ``l_c`` sums
+over the N keypoints, and for ``L_pos`` over x and y). The loss scale therefore depends neither
+on the image size nor on the number of objects, and is invariant to a common rescaling of the
+class weights. Without foreground cells the regression terms are exactly 0 (no NaN), and target
+keypoints at background cells are never read, so they may hold anything, NaN included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from e2e_segpose.model.output import SegPoseOutput, cell_centres
+
+__all__ = [
+    "DEFAULT_TAU",
+    "LossTerms",
+    "SegPoseLoss",
+    "class_pixel_counts",
+    "median_frequency_weights",
+    "focal_loss",
+    "keypoint_residuals",
+    "position_loss",
+    "confidence_loss",
+]
+
+DEFAULT_TAU = 2.0
+"""Default ``tau`` of ``L_conf`` in inverse regression units (not given in the paper): the target
+confidence ``exp(-tau d)`` is 0.5 at ``d = ln 2 / tau = 0.35`` units, i.e. about 21 px on a
+608 px input, so the inference threshold 0.5 keeps candidates within about 20 px."""
+
+_EPS = 1e-12
+
+
+@dataclass
+class LossTerms:
+    """The loss terms of one batch, each a scalar tensor.
+
+    Attributes:
+        total: ``seg + beta * pos + gamma * conf``.
+        seg: focal segmentation loss ``L_seg``.
+        pos: keypoint position loss ``L_pos``.
+        conf: keypoint confidence loss ``L_conf``.
+    """
+
+    total: torch.Tensor
+    seg: torch.Tensor
+    pos: torch.Tensor
+    conf: torch.Tensor
+
+    def as_dict(self) -> dict[str, float]:
+        """The detached values, e.g. for logging: ``{"total": ..., "seg": ..., "pos": ..., "conf": ...}``."""
+        return {name: float(value.detach()) for name, value in vars(self).items()}
+
+
+# --------------------------------------------------------------------------------------------
+# class weights
+
+
+def class_pixel_counts(labels: torch.Tensor, num_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel statistics for median-frequency balancing, accumulated over a batch of label maps.
+
+    Args:
+        labels: ``(B, H, W)`` integer label maps, values in ``[0, num_classes)``.
+        num_classes: ``K + 1`` (background included).
+
+    Returns:
+        ``(class_pixels, present_pixels)``, both ``(num_classes,)`` int64: the number of pixels of
+        each class, and the total number of pixels of the images in which the class appears.
+        Sum them over the training set before calling :func:`median_frequency_weights`.
+    """
+    if labels.ndim != 3 or labels.dtype.is_floating_point or labels.dtype == torch.bool:
+        raise ValueError(f"labels must be an integer tensor (B, H, W), got {tuple(labels.shape)} {labels.dtype}")
+    _check_label_range(labels, num_classes, "labels")
+    b, h, w = labels.shape
+    per_image = torch.bincount(
+        (labels.long() + num_classes * torch.arange(b, device=labels.device)[:, None, None]).flatten(),
+        minlength=b * num_classes,
+    ).view(b, num_classes)
+    return per_image.sum(0), (per_image > 0).long().sum(0) * (h * w)
+
+
+def median_frequency_weights(class_pixels: torch.Tensor, present_pixels: torch.Tensor) -> torch.Tensor:
+    """Median-frequency class weights ``w_c = median(freq) / freq_c`` (Eigen & Fergus 2015).
+
+    ``freq_c = class_pixels[c] / present_pixels[c]`` is the pixel-wise frequency of class ``c``
+    over the images in which it appears (the paper: "pixel-wise class frequencies rather than
+    the global class frequencies"). The median (the interpolated one, as ``numpy.median``) is
+    taken over the classes that appear; classes that never appear get weight 0.
+
+    Args:
+        class_pixels: ``(C,)`` pixel count per class (see :func:`class_pixel_counts`).
+        present_pixels: ``(C,)`` total pixel count of the images containing each class.
+
+    Returns:
+        ``(C,)`` float32 weights.
+    """
+    if class_pixels.ndim != 1 or class_pixels.shape != present_pixels.shape:
+        raise ValueError(
+            f"class_pixels and present_pixels must both have shape (C,), got "
+            f"{tuple(class_pixels.shape)} and {tuple(present_pixels.shape)}"
+        )
+    if (class_pixels < 0).any() or (class_pixels > present_pixels).any():
+        raise ValueError("class_pixels must satisfy 0 <= class_pixels <= present_pixels")
+    present = class_pixels > 0
+    if not present.any():
+        raise ValueError("class_pixels: no class has any pixel")
+    freq = class_pixels.double() / present_pixels.double().clamp_min(1)
+    median = torch.quantile(freq[present], 0.5)
+    return torch.where(present, median / freq.clamp_min(_EPS), 0.0).float()
+
+
+# --------------------------------------------------------------------------------------------
+# the three terms
+
+
+def focal_loss(
+    seg_logits: torch.Tensor, target: torch.Tensor, class_weights: torch.Tensor, gamma: float = 2.0
+) -> torch.Tensor:
+    """Class-weighted focal loss, weighted mean over cells.
+
+    Per cell ``FL = -(1 - p_y)^gamma log p_y`` with ``p_y`` the softmax probability of the target
+    class ``y``; the result is ``sum_cells w_y FL / sum_cells w_y``. With ``gamma = 0`` this is
+    ``F.cross_entropy(seg_logits, target, weight=class_weights)``.
+
+    Args:
+        seg_logits: ``(B, K+1, S_h, S_w)`` class logits.
+        target: ``(B, S_h, S_w)`` integer class labels in ``[0, K]``.
+        class_weights: ``(K+1,)`` non-negative per-class weights.
+        gamma: focusing parameter (>= 0).
+
+    Returns:
+        Scalar tensor.
+    """
+    _check_seg(seg_logits, target, class_weights)
+    if gamma < 0:
+        raise ValueError(f"gamma must be >= 0, got {gamma}")
+    target = target.long()
+    log_p = F.log_softmax(seg_logits, dim=1).gather(1, target[:, None]).squeeze(1)  # (B, S_h, S_w)
+    per_cell = -((1.0 - log_p.exp()).clamp_min(_EPS) ** gamma) * log_p  # clamp: finite gradient at p = 1
+    return _weighted_mean(per_cell, class_weights.to(per_cell)[target])
+
+
+def keypoint_residuals(kp_offsets: torch.Tensor, kp_target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Residuals ``Delta_i(c) = c + h_i(c) - g_i`` at the masked cells, in regression units.
+
+    Args:
+        kp_offsets: ``(B, N, 2, S_h, S_w)`` predicted offsets ``h`` from the cell centres.
+        kp_target: ``(B, S_h, S_w, N, 2)`` target keypoints ``g`` (only masked cells are read).
+        mask: ``(B, S_h, S_w)`` bool, the cells to evaluate.
+
+    Returns:
+        ``(F, N, 2)`` residuals of the ``F`` masked cells, in row-major (b, i, j) order.
+    """
+    s_h, s_w = kp_offsets.shape[-2:]
+    centres = cell_centres(s_h, s_w, device=kp_offsets.device, dtype=kp_offsets.dtype)  # (2, S_h, S_w)
+    predicted = (kp_offsets + centres).permute(0, 3, 4, 1, 2)  # (B, S_h, S_w, N, 2)
+    return predicted[mask] - kp_target[mask].to(predicted)
+
+
+def position_loss(
+    kp_offsets: torch.Tensor, kp_target: torch.Tensor, cls_target: torch.Tensor, class_weights: torch.Tensor
+) -> torch.Tensor:
+    """``L_pos``: per foreground cell ``sum_i ||Delta_i(c)||_1``, class-weighted mean over cells.
+
+    Args:
+        kp_offsets: ``(B, N, 2, S_h, S_w)`` predicted offsets, regression units.
+        kp_target: ``(B, S_h, S_w, N, 2)`` target keypoints, regression units.
+        cls_target: ``(B, S_h, S_w)`` integer labels, 0 = background.
+        class_weights: ``(K+1,)`` per-class weights.
+
+    Returns:
+        Scalar tensor; 0 when there is no foreground cell.
+    """
+    _check_regression(kp_offsets, kp_target, cls_target, class_weights)
+    mask, weights = _foreground(cls_target, class_weights, kp_offsets)
+    delta = keypoint_residuals(kp_offsets, kp_target, mask)  # (F, N, 2)
+    return _weighted_mean(delta.abs().sum(dim=(1, 2)), weights)
+
+
+def confidence_loss(
+    conf_logits: torch.Tensor,
+    kp_offsets: torch.Tensor,
+    kp_target: torch.Tensor,
+    cls_target: torch.Tensor,
+    class_weights: torch.Tensor,
+    tau: float = DEFAULT_TAU,
+) -> torch.Tensor:
+    """``L_conf``: per foreground cell ``sum_i |s_i(c) - exp(-tau ||Delta_i(c)||_2)|``, class-weighted mean.
+
+    The target ``exp(-tau ||Delta||_2)`` is detached: no gradient reaches ``kp_offsets``.
+
+    Args:
+        conf_logits: ``(B, N, S_h, S_w)`` confidence logits (``s = sigmoid``).
+        kp_offsets: ``(B, N, 2, S_h, S_w)`` predicted offsets, regression units.
+        kp_target: ``(B, S_h, S_w, N, 2)`` target keypoints, regression units.
+        cls_target: ``(B, S_h, S_w)`` integer labels, 0 = background.
+        class_weights: ``(K+1,)`` per-class weights.
+        tau: modulating factor (> 0), inverse regression units.
+
+    Returns:
+        Scalar tensor; 0 when there is no foreground cell.
+    """
+    _check_regression(kp_offsets, kp_target, cls_target, class_weights)
+    b, n, s_h, s_w = kp_offsets.shape[0], kp_offsets.shape[1], kp_offsets.shape[3], kp_offsets.shape[4]
+    if conf_logits.shape != (b, n, s_h, s_w):
+        raise ValueError(f"conf_logits must have shape {(b, n, s_h, s_w)}, got {tuple(conf_logits.shape)}")
+    if tau <= 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
+    mask, weights = _foreground(cls_target, class_weights, conf_logits)
+    with torch.no_grad():
+        delta = keypoint_residuals(kp_offsets, kp_target, mask)  # (F, N, 2)
+        target_conf = torch.exp(-tau * delta.norm(dim=-1))  # (F, N)
+    s = conf_logits.sigmoid().permute(0, 2, 3, 1)[mask]  # (F, N)
+    return _weighted_mean((s - target_conf.to(s)).abs().sum(dim=1), weights)
+
+
+class SegPoseLoss(nn.Module):
+    """``L = L_seg + beta L_pos + gamma L_conf`` for a :class:`SegPoseOutput` and grid targets.
+
+    Args:
+        class_weights: ``(K+1,)`` median-frequency class weights (background first); registered
+            as a buffer, so it follows ``.to(device)``.
+        beta: weight of ``L_pos``.
+        gamma: weight of ``L_conf``.
+        tau: modulating factor of the confidence target ``exp(-tau ||Delta||_2)``.
+        focal_gamma: focusing parameter of the focal loss.
+    """
+
+    class_weights: torch.Tensor
+
+    def __init__(
+        self,
+        class_weights: torch.Tensor,
+        beta: float = 1.0,
+        gamma: float = 1.0,
+        tau: float = DEFAULT_TAU,
+        focal_gamma: float = 2.0,
+    ) -> None:
+        super().__init__()
+        class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
+        _check_class_weights(class_weights)
+        for name, value in (("beta", beta), ("gamma", gamma), ("focal_gamma", focal_gamma)):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if tau <= 0:
+            raise ValueError(f"tau must be > 0, got {tau}")
+        self.register_buffer("class_weights", class_weights)
+        self.beta, self.gamma, self.tau, self.focal_gamma = beta, gamma, tau, focal_gamma
+
+    def forward(self, output: SegPoseOutput, cls_target: torch.Tensor, kp_target: torch.Tensor) -> LossTerms:
+        """Compute all terms.
+
+        Args:
+            output: network output with ``seg_logits (B, K+1, S_h, S_w)``,
+                ``kp_offsets (B, N, 2, S_h, S_w)`` and ``conf_logits (B, N, S_h, S_w)``.
+            cls_target: ``(B, S_h, S_w)`` integer labels (``GridTargets.cls`` stacked).
+            kp_target: ``(B, S_h, S_w, N, 2)`` target keypoints in regression units
+                (``GridTargets.kp2d`` stacked).
+
+        Returns:
+            :class:`LossTerms`.
+        """
+        seg = focal_loss(output.seg_logits, cls_target, self.class_weights, self.focal_gamma)
+        pos = position_loss(output.kp_offsets, kp_target, cls_target, self.class_weights)
+        conf = confidence_loss(
+            output.conf_logits, output.kp_offsets, kp_target, cls_target, self.class_weights, self.tau
+        )
+        return LossTerms(total=seg + self.beta * pos + self.gamma * conf, seg=seg, pos=pos, conf=conf)
+
+    def extra_repr(self) -> str:
+        return f"beta={self.beta}, gamma={self.gamma}, tau={self.tau}, focal_gamma={self.focal_gamma}"
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``sum(w * v) / sum(w)`` over all elements; 0 (not NaN) when the weights sum to 0."""
+    return (weights * values).sum() / weights.sum().clamp_min(_EPS)
+
+
+def _foreground(
+    cls_target: torch.Tensor, class_weights: torch.Tensor, like: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Foreground mask ``(B, S_h, S_w)`` and the class weights ``(F,)`` of its cells."""
+    mask = cls_target > 0
+    return mask, class_weights.to(like)[cls_target[mask].long()]
+
+
+def _check_class_weights(class_weights: torch.Tensor) -> None:
+    if class_weights.ndim != 1 or class_weights.numel() < 2:
+        raise ValueError(f"class_weights must have shape (K+1,) with K >= 1, got {tuple(class_weights.shape)}")
+    if not torch.isfinite(class_weights).all() or (class_weights < 0).any():
+        raise ValueError("class_weights must be finite and non-negative")
+
+
+def _check_label_range(labels: torch.Tensor, num_classes: int, name: str) -> None:
+    if labels.numel() and (labels.min() < 0 or labels.max() >= num_classes):
+        raise ValueError(
+            f"{name} values must lie in [0, {num_classes - 1}], got [{int(labels.min())}, {int(labels.max())}]"
+        )
+
+
+def _check_cls_target(cls_target: torch.Tensor, shape: tuple[int, ...], num_classes: int) -> None:
+    if cls_target.dtype.is_floating_point or cls_target.dtype == torch.bool:
+        raise ValueError(f"cls_target must be an integer tensor, got {cls_target.dtype}")
+    if tuple(cls_target.shape) != shape:
+        raise ValueError(f"cls_target must have shape {shape}, got {tuple(cls_target.shape)}")
+    _check_label_range(cls_target, num_classes, "cls_target")
+
+
+def _check_seg(seg_logits: torch.Tensor, target: torch.Tensor, class_weights: torch.Tensor) -> None:
+    if seg_logits.ndim != 4:
+        raise ValueError(f"seg_logits must have shape (B, K+1, S_h, S_w), got {tuple(seg_logits.shape)}")
+    _check_class_weights(class_weights)
+    b, c, s_h, s_w = seg_logits.shape
+    if class_weights.numel() != c:
+        raise ValueError(f"class_weights must have {c} entries (one per class), got {class_weights.numel()}")
+    _check_cls_target(target, (b, s_h, s_w), c)
+
+
+def _check_regression(
+    kp_offsets: torch.Tensor, kp_target: torch.Tensor, cls_target: torch.Tensor, class_weights: torch.Tensor
+) -> None:
+    if kp_offsets.ndim != 5 or kp_offsets.shape[2] != 2:
+        raise ValueError(f"kp_offsets must have shape (B, N, 2, S_h, S_w), got {tuple(kp_offsets.shape)}")
+    b, n, _, s_h, s_w = kp_offsets.shape
+    if tuple(kp_target.shape) != (b, s_h, s_w, n, 2):
+        raise ValueError(f"kp_target must have shape {(b, s_h, s_w, n, 2)}, got {tuple(kp_target.shape)}")
+    _check_class_weights(class_weights)
+    _check_cls_target(cls_target, (b, s_h, s_w), class_weights.numel())

@@ -1,0 +1,67 @@
+"""Fusion time per object: a 76 x 76 grid (608 x 608 input), 5 objects in a 640 x 480 image.
+
+The paper reports 3-4 ms per object for its fusion (B-10, TITAN X machine, CPU RANSAC).
+Each benchmark records ``ms_per_object`` (mean time per image / 5) in ``extra_info``, and runs
+with torch's default intra-op threads and with one thread: the fusion's tensors are small, and
+on a machine whose cores are busy with other work the multi-threaded ops wait for a free core.
+Run with ``make bench`` (``pytest tests/benchmarks --benchmark-enable``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from e2e_segpose.fusion import correspondences, estimate_poses
+from e2e_segpose.geometry import project_points
+from test_fusion import BOX, CAMERA, GRID, IMAGE_SIZE, SyntheticOutput, cells_covering, grid_mask, make_pose
+
+NUM_CLASSES = 8
+NUM_OBJECTS = 5
+TRANSLATIONS = [(-0.2, -0.1, 0.9), (0.0, -0.12, 0.8), (0.2, -0.08, 1.0), (-0.1, 0.12, 0.85), (0.15, 0.1, 0.75)]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Five objects of five classes, 10 % of each object's cells corrupted with low confidence."""
+    rng = np.random.default_rng(0)
+    synthetic = SyntheticOutput(NUM_CLASSES, len(BOX))
+    kp3d = np.stack([BOX * (1.0 + 0.1 * k) for k in range(NUM_CLASSES)])
+    for k, t in zip(range(1, NUM_OBJECTS + 1), TRANSLATIONS):
+        R, t = make_pose(rng, t)
+        kp = project_points(kp3d[k - 1], CAMERA, R, t)
+        rows, cols = cells_covering(kp)
+        synthetic.paint(k, kp, rows, cols, noise_px=1.0)
+        synthetic.corrupt(grid_mask(rows, cols) & (rng.random(GRID) < 0.1), error_px=30.0, conf_logit=-0.5)
+    return synthetic.output(), kp3d
+
+
+@pytest.fixture(autouse=True, params=[None, 1], ids=["default-threads", "1-thread"])
+def torch_threads(request):
+    """Run with torch's default number of intra-op threads, then with one."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(request.param or previous)
+    yield
+    torch.set_num_threads(previous)
+
+
+def record_per_object(benchmark) -> None:
+    benchmark.extra_info["ms_per_object"] = benchmark.stats.stats.mean * 1e3 / NUM_OBJECTS
+
+
+@pytest.mark.parametrize("strategy", ["NF", "HC", "B-10"])
+def test_bench_fusion_per_object(benchmark, scene, strategy):
+    output, kp3d = scene
+    poses = benchmark(estimate_poses, output, kp3d, CAMERA, IMAGE_SIZE, strategy)
+    assert len(poses[0]) == NUM_OBJECTS or strategy == "NF"  # NF fails where its cell is corrupted
+    record_per_object(benchmark)
+
+
+def test_bench_b10_selection_only_per_object(benchmark, scene):
+    """Instances and B-10 candidates without RANSAC (the part the end-to-end mode reuses)."""
+    output, kp3d = scene
+    with torch.no_grad():
+        corrs = benchmark(correspondences, output, kp3d, IMAGE_SIZE, "B-10")
+    assert len(corrs[0]) == NUM_OBJECTS
+    record_per_object(benchmark)
