@@ -4,7 +4,7 @@
 
 - ``L_seg``: focal loss (Lin et al. 2017) per grid cell, each cell weighted by the
   median-frequency weight of its target class (Eigen & Fergus 2015; see
-  :func:`median_frequency_weights`).
+  :func:`e2e_segpose.data.targets.median_frequency_weights`).
 - ``L_pos = sum_{c in M} sum_i ||Delta_i(c)||_1`` with ``Delta_i(c) = c + h_i(c) - g_i``: cell
   centre ``c`` plus predicted offset ``h_i(c)`` minus target keypoint ``g_i``, all in regression
   units (the input width and height each span 10 units).
@@ -39,8 +39,6 @@ __all__ = [
     "DEFAULT_TAU",
     "LossTerms",
     "SegPoseLoss",
-    "class_pixel_counts",
-    "median_frequency_weights",
     "focal_loss",
     "keypoint_residuals",
     "position_loss",
@@ -74,63 +72,6 @@ class LossTerms:
     def as_dict(self) -> dict[str, float]:
         """The detached values, e.g. for logging: ``{"total": ..., "seg": ..., "pos": ..., "conf": ...}``."""
         return {name: float(value.detach()) for name, value in vars(self).items()}
-
-
-# --------------------------------------------------------------------------------------------
-# class weights
-
-
-def class_pixel_counts(labels: torch.Tensor, num_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pixel statistics for median-frequency balancing, accumulated over a batch of label maps.
-
-    Args:
-        labels: ``(B, H, W)`` integer label maps, values in ``[0, num_classes)``.
-        num_classes: ``K + 1`` (background included).
-
-    Returns:
-        ``(class_pixels, present_pixels)``, both ``(num_classes,)`` int64: the number of pixels of
-        each class, and the total number of pixels of the images in which the class appears.
-        Sum them over the training set before calling :func:`median_frequency_weights`.
-    """
-    if labels.ndim != 3 or labels.dtype.is_floating_point or labels.dtype == torch.bool:
-        raise ValueError(f"labels must be an integer tensor (B, H, W), got {tuple(labels.shape)} {labels.dtype}")
-    _check_label_range(labels, num_classes, "labels")
-    b, h, w = labels.shape
-    per_image = torch.bincount(
-        (labels.long() + num_classes * torch.arange(b, device=labels.device)[:, None, None]).flatten(),
-        minlength=b * num_classes,
-    ).view(b, num_classes)
-    return per_image.sum(0), (per_image > 0).long().sum(0) * (h * w)
-
-
-def median_frequency_weights(class_pixels: torch.Tensor, present_pixels: torch.Tensor) -> torch.Tensor:
-    """Median-frequency class weights ``w_c = median(freq) / freq_c`` (Eigen & Fergus 2015).
-
-    ``freq_c = class_pixels[c] / present_pixels[c]`` is the pixel-wise frequency of class ``c``
-    over the images in which it appears (the paper: "pixel-wise class frequencies rather than
-    the global class frequencies"). The median (the interpolated one, as ``numpy.median``) is
-    taken over the classes that appear; classes that never appear get weight 0.
-
-    Args:
-        class_pixels: ``(C,)`` pixel count per class (see :func:`class_pixel_counts`).
-        present_pixels: ``(C,)`` total pixel count of the images containing each class.
-
-    Returns:
-        ``(C,)`` float32 weights.
-    """
-    if class_pixels.ndim != 1 or class_pixels.shape != present_pixels.shape:
-        raise ValueError(
-            f"class_pixels and present_pixels must both have shape (C,), got "
-            f"{tuple(class_pixels.shape)} and {tuple(present_pixels.shape)}"
-        )
-    if (class_pixels < 0).any() or (class_pixels > present_pixels).any():
-        raise ValueError("class_pixels must satisfy 0 <= class_pixels <= present_pixels")
-    present = class_pixels > 0
-    if not present.any():
-        raise ValueError("class_pixels: no class has any pixel")
-    freq = class_pixels.double() / present_pixels.double().clamp_min(1)
-    median = torch.quantile(freq[present], 0.5)
-    return torch.where(present, median / freq.clamp_min(_EPS), 0.0).float()
 
 
 # --------------------------------------------------------------------------------------------

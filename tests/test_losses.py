@@ -10,10 +10,8 @@ import torch.nn.functional as F
 
 from e2e_segpose.losses import (
     SegPoseLoss,
-    class_pixel_counts,
     confidence_loss,
     focal_loss,
-    median_frequency_weights,
     position_loss,
 )
 from e2e_segpose.model.output import SegPoseOutput
@@ -177,16 +175,6 @@ def test_no_foreground_gives_zero_regression_terms_without_nan():
     assert torch.isfinite(terms.total)
     terms.total.backward()
     assert (out.kp_offsets.grad == 0).all()
-
-
-def test_median_frequency_weights_by_hand():
-    labels = torch.tensor([[[0, 0], [0, 1]], [[0, 0], [2, 2]]])
-    class_pixels, present_pixels = class_pixel_counts(labels, num_classes=4)
-    assert class_pixels.tolist() == [5, 1, 2, 0]
-    assert present_pixels.tolist() == [8, 4, 4, 0]
-    # frequencies 5/8, 1/4, 1/2 over the images containing each class; median 1/2; class 3 absent
-    weights = median_frequency_weights(class_pixels, present_pixels)
-    assert weights.tolist() == pytest.approx([0.8, 2.0, 1.0, 0.0])
 
 
 def test_shape_and_value_checks_name_the_argument():

@@ -104,7 +104,8 @@ def train_baseline(
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
-        return criterion(model(batch.images), batch.cls, batch.kp2d)
+        terms = criterion(model(batch.images), batch.cls, batch.kp2d)
+        return {"loss": terms.total, "seg": terms.seg, "pos": terms.pos, "conf": terms.conf}
 
     run = TrainingRun(
         model=model,
