@@ -18,7 +18,7 @@ def reference_dir() -> Path:
     return Path(os.environ.get("SEGPOSE_REFERENCE", REPO_ROOT.parent / "shared" / "reference"))
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def reference() -> Path:
     """The authors' reference files; the test is skipped, with the reason, when absent."""
     path = reference_dir()

@@ -1,0 +1,141 @@
+"""``SegPoseNet``: the two-stream segmentation-driven pose network of Hu et al. (CVPR 2019).
+
+A Darknet encoder shared by two decoder streams. The segmentation stream predicts, per cell
+of the stride-8 grid, logits over ``num_objects + 1`` classes (0 = background); the
+regression stream predicts ``3 N`` channels in the authors' order: ``N`` confidence logits,
+``N`` x offsets, ``N`` y offsets (offsets from the cell centre, in the paper's [0, 10] units).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import torch
+from torch import nn
+
+from e2e_segpose.model.darknet import ENCODERS, DarknetEncoder
+from e2e_segpose.model.decoder import DecoderStream
+from e2e_segpose.model.layers import DarknetBlock
+from e2e_segpose.model.output import SegPoseOutput
+
+__all__ = ["SegPoseNet", "OUTPUT_STRIDE", "INPUT_MULTIPLE", "SEG_FOREGROUND_PRIOR", "split_regression"]
+
+OUTPUT_STRIDE = 8
+"""Input pixels per grid cell."""
+
+INPUT_MULTIPLE = 32
+"""Input height and width must be multiples of this (the encoder's total stride)."""
+
+SEG_FOREGROUND_PRIOR = 0.01
+"""Initial total foreground probability of the segmentation head (the focal-loss prior of Lin et al.)."""
+
+_HEAD_INIT_STD = 0.01
+
+
+def _check_count(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+def split_regression(reg: torch.Tensor, num_keypoints: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Split raw regression channels into confidence logits and offsets.
+
+    Args:
+        reg: ``(B, 3N, S_h, S_w)`` in the authors' order (N confidences, N x, N y).
+        num_keypoints: ``N``.
+
+    Returns:
+        ``conf_logits (B, N, S_h, S_w)`` and ``kp_offsets (B, N, 2, S_h, S_w)`` (x, y).
+    """
+    conf_logits = reg[:, :num_keypoints]
+    kp_offsets = reg[:, num_keypoints:].unflatten(1, (2, num_keypoints)).transpose(1, 2).contiguous()
+    return conf_logits, kp_offsets
+
+
+class SegPoseNet(nn.Module):
+    """Two-stream network: images ``(B, 3, H, W)`` in [0, 1] RGB -> :class:`SegPoseOutput`.
+
+    ``H`` and ``W`` must be multiples of 32; the output grid is ``(H / 8, W / 8)``. The model
+    does not resize or normalise (the paper feeds RGB in [0, 1], no mean/std).
+
+    Args:
+        num_objects: ``K``, number of object classes (the segmentation has ``K + 1`` channels).
+        num_keypoints: ``N``, keypoints per object (8 bounding-box corners in the paper).
+        backbone: ``"darknet53"`` (the authors' network, 71.3 M parameters for 8 objects) or
+            ``"tiny"`` (same family, 2.9 M parameters, for CPU training).
+
+    Attributes:
+        num_objects, num_keypoints, backbone: the constructor arguments.
+        encoder: the shared :class:`DarknetEncoder`.
+        seg_stream, reg_stream: the two :class:`DecoderStream` s.
+    """
+
+    def __init__(self, num_objects: int, num_keypoints: int = 8, backbone: str = "darknet53") -> None:
+        super().__init__()
+        self.num_objects = _check_count("num_objects", num_objects)
+        self.num_keypoints = _check_count("num_keypoints", num_keypoints)
+        if backbone not in ENCODERS:
+            raise ValueError(f"backbone must be one of {sorted(ENCODERS)}, got {backbone!r}")
+        self.backbone = backbone
+        self.encoder = DarknetEncoder(ENCODERS[backbone])
+        self.seg_stream = DecoderStream(self.encoder.feature_channels, num_objects + 1)
+        self.reg_stream = DecoderStream(self.encoder.feature_channels, 3 * num_keypoints)
+        self._init_heads()
+
+    @property
+    def architecture(self) -> dict[str, int | str]:
+        """``{"num_objects", "num_keypoints", "backbone"}``: what rebuilds this network."""
+        return {"num_objects": self.num_objects, "num_keypoints": self.num_keypoints, "backbone": self.backbone}
+
+    def _init_heads(self) -> None:
+        """Small head weights; background logit set so foreground starts at ``SEG_FOREGROUND_PRIOR``.
+
+        With logits ``(b, 0, ..., 0)`` the softmax gives background ``e^b / (e^b + K)``; that is
+        ``1 - prior`` for ``b = log(K (1 - prior) / prior)``. Regression biases are 0 (offsets at
+        the cell centre, confidences 0.5).
+        """
+        for head in (self.seg_stream.out.conv, self.reg_stream.out.conv):
+            nn.init.normal_(head.weight, std=_HEAD_INIT_STD)
+            nn.init.zeros_(head.bias)
+        prior = SEG_FOREGROUND_PRIOR
+        with torch.no_grad():
+            self.seg_stream.out.conv.bias[0] = math.log(self.num_objects * (1.0 - prior) / prior)
+
+    def check_images(self, images: torch.Tensor) -> None:
+        """Raise ``ValueError`` unless ``images`` is a float ``(B, 3, H, W)`` tensor, H and W multiples of 32."""
+        if not isinstance(images, torch.Tensor):
+            raise ValueError(f"images must be a torch.Tensor, got {type(images).__name__}")
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must have shape (B, 3, H, W), got {tuple(images.shape)}")
+        if not images.is_floating_point():
+            raise ValueError(f"images must be a float tensor in [0, 1], got dtype {images.dtype}")
+        height, width = images.shape[-2:]
+        if height == 0 or width == 0 or height % INPUT_MULTIPLE or width % INPUT_MULTIPLE:
+            raise ValueError(
+                f"images: height and width must be positive multiples of {INPUT_MULTIPLE}, got {height}x{width} (HxW)"
+            )
+
+    def forward(self, images: torch.Tensor) -> SegPoseOutput:
+        """Run both streams.
+
+        Args:
+            images: ``(B, 3, H, W)`` float RGB in [0, 1], ``H`` and ``W`` multiples of 32.
+
+        Returns:
+            ``SegPoseOutput`` with ``seg_logits (B, K+1, H/8, W/8)``,
+            ``kp_offsets (B, N, 2, H/8, W/8)`` and ``conf_logits (B, N, H/8, W/8)``.
+        """
+        self.check_images(images)
+        features = self.encoder(images)
+        seg_logits = self.seg_stream(*features)
+        conf_logits, kp_offsets = split_regression(self.reg_stream(*features), self.num_keypoints)
+        return SegPoseOutput(seg_logits=seg_logits, kp_offsets=kp_offsets, conf_logits=conf_logits)
+
+    def darknet_blocks(self) -> Iterator[DarknetBlock]:
+        """The network as the authors' Darknet cfg lists it (the regression stream opens with a route)."""
+        yield from self.encoder.darknet_blocks()
+        yield from self.seg_stream.darknet_blocks()
+        yield "route"
+        yield from self.reg_stream.darknet_blocks()
