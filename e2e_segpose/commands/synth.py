@@ -1,0 +1,67 @@
+"""``segpose synth``: generate a synthetic BOP split (see :mod:`e2e_segpose.data.synth`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "synth",
+        help="render synthetic training (or held-out test) images as a BOP split",
+        description=(
+            "Render N images of 3 to 8 occluding objects at random poses on random backgrounds and write "
+            "them as the BOP split OUT/SPLIT (rgb/, mask_visib/, scene_camera.json, scene_gt.json, "
+            "scene_gt_info.json with visib_fract), plus OUT/models. Deterministic for a seed; a re-run "
+            "with the same arguments completes an interrupted split."
+        ),
+    )
+    p.add_argument("--out", required=True, help="dataset folder (gets models/ and the split folder)")
+    p.add_argument("--n", type=int, required=True, help="number of images")
+    p.add_argument("--split", default=None, help="split folder name (default: train, or test with --heldout)")
+    p.add_argument("--heldout", action="store_true", help="held-out test split: heavy occlusion, split 'test'")
+    p.add_argument("--occlusion", choices=("normal", "heavy"), default=None, help="occlusion profile (default normal)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--models", default=None, help="BOP models/ folder to render instead of the embedded objects")
+    p.add_argument("--backgrounds", default=None, help="folder of background images (default: procedural)")
+    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    p.add_argument(
+        "--camera", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,
+        help="intrinsics in pixels (default: Occluded-LINEMOD's, scaled to --width x --height)",
+    )
+    p.add_argument("--min-objects", type=int, default=3)
+    p.add_argument("--max-objects", type=int, default=8)
+    p.add_argument("--allow-repeats", action="store_true", help="allow several instances of one object per image")
+    p.add_argument("--image-format", choices=("jpg", "png"), default="jpg", help="rgb image format (default jpg)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from e2e_segpose.data.synth import generate_split
+    from e2e_segpose.geometry import intrinsics_matrix
+
+    split = args.split or ("test" if args.heldout else "train")
+    occlusion = args.occlusion or ("heavy" if args.heldout else "normal")
+    result = generate_split(
+        args.out,
+        split,
+        args.n,
+        models_dir=args.models,
+        seed=args.seed,
+        width=args.width,
+        height=args.height,
+        K=None if args.camera is None else intrinsics_matrix(*args.camera),
+        min_objects=args.min_objects,
+        max_objects=args.max_objects,
+        backgrounds=args.backgrounds,
+        occlusion=occlusion,
+        allow_repeats=args.allow_repeats,
+        image_format=args.image_format,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    print(f"{result.split_dir}: {result.generated} images generated, {result.skipped} already complete")
+    return 0

@@ -1,0 +1,607 @@
+"""Synthetic training and test scenes, written as BOP splits (``segpose synth``).
+
+As the paper (Sec. 4.1): 3 to 8 objects at random image locations, orientations and
+distances over random backgrounds, so that they occlude each other; the occlusion state and
+the visible masks come from the renderer's label map (:mod:`e2e_segpose.data.render`).
+
+Scene sampling, per image:
+
+- the number of objects is uniform in ``[min_objects, max_objects]``; without
+  ``allow_repeats`` each object appears at most once, so the number is capped at the number
+  of distinct objects; with it, objects are drawn with replacement (several cans);
+- the first object's box centre goes to a uniform random image location (5% margin), and
+  each later one either anywhere too or, with probability ``attach``, next to a random earlier
+  object, at an image distance of ``offset`` times the sum of their projected radii (below 1
+  they overlap); depths are uniform, rotations uniform on SO(3); a position whose bounding
+  sphere (half the diameter) would cut an earlier object's is redrawn (up to 25 times, then
+  kept), so objects overlap in the image but rarely interpenetrate;
+- ``occlusion="normal"``: ``attach`` 0.6, ``offset`` 0.5 to 1.3, depth 0.5 to 1.2 m (with
+  the embedded objects: mean visible fraction 0.85, 19% of instances 30-70% visible);
+  ``"heavy"`` (the held-out test profile): at least 6 objects, all attached, ``offset`` 0.35
+  to 0.65 (mean visible fraction 0.65, 29% of instances 30-70% visible, 8% below 10%);
+- lighting: ambient 0.25 to 0.6, one directional light of random direction (from the camera
+  side), intensity 1.5 to 4.5 and a slight colour tint.
+
+Every rendered instance is annotated, however hidden: ``scene_gt_info.json`` records its
+``visib_fract`` (visible pixels over the pixels of its full projected silhouette, counted in
+and out of the image as the BOP toolkit does), and readers filter, e.g.
+``BopDataset(..., min_visib_fract=0.1)``.
+
+Determinism and resuming: image ``g`` of a split is drawn from
+``SeedSequence([seed, crc32(split), g])`` alone, so the output does not depend on
+``workers`` and a re-run regenerates exactly what is missing. Images are BOP-numbered
+``scene = g // images_per_scene``, ``im_id = g % images_per_scene``. Every file is written to a
+temporary name and moved into place; a scene's JSONs are rewritten (atomically) every
+``flush_every`` images and at the end, and ``synth_manifest.json`` (last) lists the CRC-32 of
+every file of every complete image. A re-run with the same settings (``synth_config.json``)
+skips the images whose files all match the manifest and regenerates the rest; a run with
+different settings into the same split is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+import zlib
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from e2e_segpose.data.backgrounds import BackgroundSource, background_source
+from e2e_segpose.data.bop import (
+    SceneWriter,
+    check_intrinsics,
+    copy_models,
+    gt_entry,
+    gt_info_entry,
+    read_json,
+    read_models,
+    remove_temp_files,
+    write_image_files,
+    write_json_atomic,
+    write_models,
+)
+from e2e_segpose.data.embedded import embedded_objects
+from e2e_segpose.data.render import Lighting, ObjectPose, Renderer, Rendering, Silhouette
+from e2e_segpose.data.sample import Instance, Sample
+from e2e_segpose.geometry import intrinsics_matrix, random_rotation
+from e2e_segpose.objects import ObjectModel
+
+__all__ = [
+    "DEFAULT_K",
+    "default_intrinsics",
+    "OCCLUSION_PROFILES",
+    "OcclusionProfile",
+    "SceneSpec",
+    "SynthSettings",
+    "SynthImage",
+    "SynthResult",
+    "ImageMaker",
+    "sample_scene",
+    "sample_lighting",
+    "generate_split",
+]
+
+DEFAULT_K = intrinsics_matrix(572.4114, 573.57043, 325.2611, 242.04899)
+"""LINEMOD / Occluded-LINEMOD intrinsics (640 x 480)."""
+
+
+def default_intrinsics(width: int, height: int) -> np.ndarray:
+    """:data:`DEFAULT_K` scaled from 640 x 480 to ``width x height`` (same field of view)."""
+    sx, sy = width / 640.0, height / 480.0
+    return intrinsics_matrix(DEFAULT_K[0, 0] * sx, DEFAULT_K[1, 1] * sy, DEFAULT_K[0, 2] * sx, DEFAULT_K[1, 2] * sy)
+
+
+CONFIG_FILE = "synth_config.json"
+MANIFEST_FILE = "synth_manifest.json"
+
+
+@dataclass(frozen=True)
+class OcclusionProfile:
+    """How objects are placed relative to each other, hence how much they occlude each other.
+
+    Attributes:
+        attach: probability that an object (after the first) is placed next to an earlier one
+            rather than anywhere in the image.
+        offset: ``(lo, hi)`` range of the image distance between an attached object and its
+            anchor, in units of the sum of their projected radii (below 1 they overlap).
+        depth: ``(near, far)`` range of object distances in metres.
+        min_objects: lower bound on the number of objects (on top of ``min_objects``).
+    """
+
+    attach: float
+    offset: tuple[float, float]
+    depth: tuple[float, float]
+    min_objects: int = 0
+
+
+OCCLUSION_PROFILES = {
+    "normal": OcclusionProfile(attach=0.6, offset=(0.5, 1.3), depth=(0.5, 1.2)),
+    "heavy": OcclusionProfile(attach=1.0, offset=(0.35, 0.65), depth=(0.5, 1.2), min_objects=6),
+}
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """One sampled scene: the objects with their poses and the lighting."""
+
+    objects_and_poses: list[ObjectPose]
+    lighting: Lighting
+
+
+def sample_lighting(rng: np.random.Generator) -> Lighting:
+    """Random ambient level, light direction (from the camera side), intensity and tint."""
+    direction = np.array([rng.normal(0.0, 0.5), rng.normal(0.0, 0.5), 1.0])
+    return Lighting(
+        ambient=float(rng.uniform(0.25, 0.6)),
+        direction=tuple(float(v) for v in direction / np.linalg.norm(direction)),
+        intensity=float(rng.uniform(1.5, 4.5)),
+        colour=tuple(float(v) for v in 1.0 - rng.uniform(0.0, 0.2, size=3)),
+    )
+
+
+def _box_centre(model: ObjectModel) -> np.ndarray:
+    """Centre ``(3,)`` of the model's bounding box, object frame."""
+    v = model.mesh.vertices
+    return (v.min(axis=0) + v.max(axis=0)) / 2.0
+
+
+def sample_scene(
+    rng: np.random.Generator,
+    objects: Sequence[ObjectModel],
+    K: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    min_objects: int = 3,
+    max_objects: int = 8,
+    occlusion: str = "normal",
+    allow_repeats: bool = False,
+) -> SceneSpec:
+    """Draw objects, poses and lighting for one image (see the module docstring).
+
+    An object is never placed nearer than its diameter, so that it lies in front of the camera.
+    """
+    if occlusion not in OCCLUSION_PROFILES:
+        raise ValueError(f"occlusion must be one of {sorted(OCCLUSION_PROFILES)}, got {occlusion!r}")
+    if not objects:
+        raise ValueError("objects must not be empty")
+    if not 1 <= min_objects <= max_objects:
+        raise ValueError(f"need 1 <= min_objects <= max_objects, got {min_objects} and {max_objects}")
+    profile = OCCLUSION_PROFILES[occlusion]
+    lo = max(min_objects, profile.min_objects)
+    count = int(rng.integers(min(lo, max_objects), max_objects + 1))
+    if not allow_repeats:
+        count = min(count, len(objects))
+    chosen = rng.choice(len(objects), size=count, replace=allow_repeats)
+    K_inv = np.linalg.inv(K)
+    focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+    lo_px, hi_px = np.array([0.05 * width, 0.05 * height]), np.array([0.95 * width, 0.95 * height])
+    placed: list[tuple[np.ndarray, np.ndarray, float]] = []  # (image centre, camera-frame centre, radius)
+    out: list[ObjectPose] = []
+    for k in chosen:
+        model = objects[int(k)]
+        radius = model.diameter / 2.0
+        attach = bool(placed) and rng.random() < profile.attach
+        for _ in range(25):
+            z = max(rng.uniform(*profile.depth), model.diameter)
+            if attach:
+                anchor_uv, anchor, anchor_radius = placed[int(rng.integers(len(placed)))]
+                reach = focal * (radius / z + anchor_radius / anchor[2]) * rng.uniform(*profile.offset)
+                angle = rng.uniform(0.0, 2.0 * np.pi)
+                uv = np.clip(anchor_uv + reach * np.array([np.cos(angle), np.sin(angle)]), lo_px, hi_px)
+            else:
+                uv = rng.uniform(lo_px, hi_px)
+            position = z * (K_inv @ np.array([uv[0], uv[1], 1.0]))
+            if all(np.linalg.norm(position - c) >= radius + r for _, c, r in placed):
+                break
+        R = random_rotation(rng)
+        placed.append((uv, position, radius))
+        out.append((model, R, position - R @ _box_centre(model)))
+    return SceneSpec(out, sample_lighting(rng))
+
+
+@dataclass(frozen=True)
+class SynthSettings:
+    """Everything that determines a synthetic split's images (recorded in ``synth_config.json``)."""
+
+    split: str = "train"
+    seed: int = 0
+    width: int = 640
+    height: int = 480
+    K: tuple[float, ...] = tuple(DEFAULT_K.reshape(9))
+    min_objects: int = 3
+    max_objects: int = 8
+    occlusion: str = "normal"
+    allow_repeats: bool = False
+    backgrounds: str | None = None
+    image_format: str = "jpg"
+    images_per_scene: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+        if not self.split or "/" in self.split or self.split in (".", ".."):
+            raise ValueError(f"split must be a plain folder name, got {self.split!r}")
+        if self.width < 8 or self.height < 8:
+            raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
+        check_intrinsics(np.reshape(self.K, (3, 3)), "K")
+        if not 1 <= self.min_objects <= self.max_objects:
+            raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
+        if self.occlusion not in OCCLUSION_PROFILES:
+            raise ValueError(f"occlusion must be one of {sorted(OCCLUSION_PROFILES)}, got {self.occlusion!r}")
+        if self.image_format not in ("jpg", "png"):
+            raise ValueError(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
+        if self.images_per_scene < 1:
+            raise ValueError(f"images_per_scene must be positive, got {self.images_per_scene}")
+
+    @property
+    def camera(self) -> np.ndarray:
+        """The ``(3, 3)`` camera matrix."""
+        return np.reshape(np.asarray(self.K, dtype=np.float64), (3, 3))
+
+    def image_seed(self, index: int) -> np.random.SeedSequence:
+        """The seed of image ``index`` of the split (independent of any other image)."""
+        return np.random.SeedSequence([self.seed, zlib.crc32(self.split.encode()), index])
+
+    def location(self, index: int) -> tuple[int, int]:
+        """``(scene_id, im_id)`` of image ``index``."""
+        return divmod(index, self.images_per_scene)
+
+
+@dataclass
+class SynthImage:
+    """One generated image: the sample and each instance's full silhouette."""
+
+    sample: Sample
+    silhouettes: list[Silhouette]
+
+
+@dataclass(frozen=True)
+class _ImageRecord:
+    """What a worker sends back for one written image."""
+
+    index: int
+    K: np.ndarray
+    gt: list[dict[str, Any]]
+    gt_info: list[dict[str, Any]]
+    files: dict[str, int]
+
+
+@dataclass
+class _Rendered:
+    """Image ``index`` after its GL work; ``rng`` continues where the scene sampling stopped."""
+
+    index: int
+    rng: np.random.Generator
+    spec: SceneSpec
+    rendering: Rendering
+    silhouettes: list[Silhouette]
+
+
+class ImageMaker:
+    """Makes (and writes) the images of a synthetic split; holds one :class:`Renderer`.
+
+    An image is made in two stages: the GL stage (scene sampling, render, silhouettes) and the
+    CPU stage (background, compositing, masks, encoding, files). :meth:`write_many` runs the CPU
+    stage of one image in a helper thread while this thread renders the next (OpenCV, zlib,
+    NumPy and file writes release the GIL); the images do not depend on it.
+    """
+
+    def __init__(self, settings: SynthSettings, objects: Sequence[ObjectModel], backgrounds: BackgroundSource | None = None) -> None:
+        if not objects:
+            raise ValueError("objects must not be empty")
+        self.settings = settings
+        self.objects = list(objects)
+        self.backgrounds = backgrounds if backgrounds is not None else background_source(settings.backgrounds)
+        self._renderer: Renderer | None = None
+
+    @property
+    def renderer(self) -> Renderer:
+        if self._renderer is None:
+            self._renderer = Renderer(self.settings.width, self.settings.height)
+        return self._renderer
+
+    def scene(self, rng: np.random.Generator) -> SceneSpec:
+        """Sample one scene with this split's settings."""
+        s = self.settings
+        return sample_scene(
+            rng, self.objects, s.camera, s.width, s.height,
+            min_objects=s.min_objects, max_objects=s.max_objects, occlusion=s.occlusion, allow_repeats=s.allow_repeats,
+        )  # fmt: skip
+
+    def _render(self, index: int) -> _Rendered:
+        """GL stage: sample the scene, render it and the objects' full silhouettes."""
+        s = self.settings
+        rng = np.random.default_rng(s.image_seed(index))
+        spec = self.scene(rng)
+        rendering = self.renderer.render(spec.objects_and_poses, s.camera, spec.lighting)
+        silhouettes = self.renderer.silhouettes(spec.objects_and_poses, s.camera, rendering.labels)
+        return _Rendered(index, rng, spec, rendering, silhouettes)
+
+    def _finish(self, rendered: _Rendered) -> SynthImage:
+        """CPU stage: draw the background, composite, and build the instances."""
+        s = self.settings
+        background = self.backgrounds(rendered.rng, s.width, s.height)
+        instances = []
+        for i, ((model, R, t), full) in enumerate(zip(rendered.spec.objects_and_poses, rendered.silhouettes)):
+            visible = rendered.rendering.labels == i
+            fraction = float(np.count_nonzero(visible)) / full.area if full.area else 0.0
+            instances.append(Instance(model.obj_id, R, t, visible, min(fraction, 1.0)))
+        scene_id, im_id = s.location(rendered.index)
+        sample = Sample(rendered.rendering.composite(background), s.camera, instances, scene_id, im_id)
+        return SynthImage(sample, rendered.silhouettes)
+
+    def make(self, index: int) -> SynthImage:
+        """Generate image ``index`` (deterministic) without writing it."""
+        return self._finish(self._render(index))
+
+    def _save(self, index: int, made: SynthImage, split_dir: Path) -> _ImageRecord:
+        """Write an image's rgb and mask files; returns its annotations."""
+        sample, (w, h) = made.sample, made.sample.size
+        scene_dir = split_dir / f"{sample.scene_id:06d}"
+        masks = [inst.mask_visib for inst in sample.instances]
+        files = write_image_files(scene_dir, sample.im_id, sample.image, masks, self.settings.image_format)
+        gt = [gt_entry(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
+        gt_info = [
+            gt_info_entry(
+                inst.mask_visib, inst.visib_fract,
+                bbox_obj=full.bbox(), px_count_all=full.area, px_count_valid=full.count_in_image(w, h),
+            )  # fmt: skip
+            for inst, full in zip(sample.instances, made.silhouettes)
+        ]
+        return _ImageRecord(index, sample.K, gt, gt_info, files)
+
+    def _finish_and_save(self, rendered: _Rendered, split_dir: Path) -> _ImageRecord:
+        return self._save(rendered.index, self._finish(rendered), split_dir)
+
+    def write(self, index: int, split_dir: Path) -> _ImageRecord:
+        """Generate image ``index`` and write its files (no pipelining); returns its annotations."""
+        return self._finish_and_save(self._render(index), split_dir)
+
+    def write_many(self, indices: Sequence[int], split_dir: Path) -> Iterator[_ImageRecord]:
+        """Generate and write images, pipelined (see the class docstring); yields in order.
+
+        If rendering fails or is interrupted, the image being finished is still written (but
+        not yielded) before the exception propagates.
+        """
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="synth-write") as pool:
+            pending = None
+            for index in indices:
+                rendered = self._render(index)
+                if pending is not None:
+                    yield pending.result()
+                pending = pool.submit(self._finish_and_save, rendered, split_dir)
+            if pending is not None:
+                yield pending.result()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+# ---------------------------------------------------------------------------------------------
+# Split bookkeeping: settings record, per-scene manifests, resume
+# ---------------------------------------------------------------------------------------------
+
+
+def _objects_signature(objects: Sequence[ObjectModel]) -> list[dict[str, Any]]:
+    """Per object: id, name, symmetry and a SHA-1 of the mesh (vertices, faces)."""
+    out = []
+    for o in objects:
+        digest = hashlib.sha1(np.ascontiguousarray(o.mesh.vertices, dtype=np.float64).tobytes())
+        digest.update(np.ascontiguousarray(o.mesh.faces, dtype=np.int64).tobytes())
+        out.append({"obj_id": o.obj_id, "name": o.name, "symmetric": o.symmetric, "mesh_sha1": digest.hexdigest()})
+    return out
+
+
+def _check_or_write_config(split_dir: Path, record: dict[str, Any]) -> None:
+    path = split_dir / CONFIG_FILE
+    if path.is_file():
+        old = read_json(path)
+        if old != record:
+            keys = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k)) if isinstance(old, dict) else ["*"]
+            raise ValueError(
+                f"{path}: this split was generated with other settings ({', '.join(keys)} differ); "
+                "use another --out or --split, or delete the split"
+            )
+    else:
+        split_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, record)
+
+
+def _prepare_models(models_out: Path, objects: Sequence[ObjectModel], models_dir: Path | None) -> None:
+    """Write the split's ``models/`` folder unless it exists; check its ids when it does."""
+    info = models_out / "models_info.json"
+    if info.is_file():
+        ids = read_json(info)
+        if not isinstance(ids, dict) or sorted(int(k) for k in ids) != sorted(o.obj_id for o in objects):
+            raise ValueError(f"{info} lists other objects than the ones being rendered; use another --out")
+    elif models_dir is not None:
+        copy_models(models_dir, models_out)
+    else:
+        write_models(objects, models_out)
+
+
+class _SceneBook:
+    """One scene's annotations (``SceneWriter``) and manifest of verified image files."""
+
+    def __init__(self, scene_dir: Path) -> None:
+        self.scene_dir = scene_dir
+        for folder in (scene_dir, scene_dir / "rgb", scene_dir / "mask_visib"):
+            remove_temp_files(folder)
+        self.writer = SceneWriter(scene_dir)
+        path = scene_dir / MANIFEST_FILE
+        data = read_json(path) if path.is_file() else {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path} must map image ids to file checksums")
+        self.manifest: dict[int, dict[str, int]] = {int(k): v for k, v in data.items()}
+        self.pending = 0
+
+    def is_complete(self, im_id: int) -> bool:
+        """Whether the image is annotated and every file it lists is present with its checksum."""
+        files = self.manifest.get(im_id)
+        if files is None or im_id not in self.writer.complete_ids():
+            return False
+        if len(files) != len(self.writer.gt[im_id]) + 1:  # rgb + one mask per instance
+            return False
+        for rel, crc in files.items():
+            path = self.scene_dir / rel
+            if not path.is_file() or zlib.crc32(path.read_bytes()) != crc:
+                return False
+        return True
+
+    def add(self, im_id: int, record: _ImageRecord) -> None:
+        self.writer.add(im_id, record.K, record.gt, record.gt_info)
+        self.manifest[im_id] = record.files
+        self.pending += 1
+
+    def flush(self) -> None:
+        """Write the scene JSONs, then the manifest (which is what marks images complete)."""
+        if self.pending:
+            self.writer.flush()
+            write_json_atomic(self.scene_dir / MANIFEST_FILE, {k: self.manifest[k] for k in sorted(self.manifest)})
+            self.pending = 0
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    """Outcome of :func:`generate_split`."""
+
+    split_dir: Path
+    generated: int
+    skipped: int
+
+
+_WORKER: ImageMaker | None = None
+
+
+def _init_worker(settings: SynthSettings, objects: list[ObjectModel]) -> None:
+    global _WORKER
+    _WORKER = ImageMaker(settings, objects)
+
+
+def _work(job: tuple[list[int], Path]) -> list[_ImageRecord]:
+    assert _WORKER is not None
+    return list(_WORKER.write_many(*job))
+
+
+def _records(
+    maker_args: tuple[SynthSettings, list[ObjectModel]], todo: list[int], split_dir: Path, workers: int
+) -> Iterator[_ImageRecord]:
+    """Generate and write the images, in this process or in ``workers`` spawned processes."""
+    if workers == 1:
+        maker = ImageMaker(*maker_args)
+        try:
+            yield from maker.write_many(todo, split_dir)
+        finally:
+            maker.close()
+        return
+    size = max(1, min(8, len(todo) // (4 * workers)))  # chunks keep each worker's pipeline busy
+    jobs = [(todo[i : i + size], split_dir) for i in range(0, len(todo), size)]
+    # spawn, not fork: each worker needs its own fresh OpenGL context
+    with multiprocessing.get_context("spawn").Pool(workers, _init_worker, maker_args) as pool:
+        for records in pool.imap_unordered(_work, jobs):
+            yield from records
+
+
+def generate_split(
+    out_root: str | Path,
+    split: str = "train",
+    n: int = 1000,
+    objects: Sequence[ObjectModel] | None = None,
+    *,
+    models_dir: str | Path | None = None,
+    seed: int = 0,
+    width: int = 640,
+    height: int = 480,
+    K: np.ndarray | None = None,
+    min_objects: int = 3,
+    max_objects: int = 8,
+    backgrounds: str | Path | None = None,
+    occlusion: str = "normal",
+    allow_repeats: bool = False,
+    image_format: str = "jpg",
+    images_per_scene: int = 1000,
+    workers: int = 1,
+    flush_every: int = 50,
+    progress: bool = True,
+) -> SynthResult:
+    """Generate (or complete) a synthetic BOP split ``out_root/<split>`` of ``n`` images.
+
+    Args:
+        out_root: dataset folder; ``out_root/models`` is written too unless present.
+        split: split folder name.
+        n: number of images (image indices ``0 .. n-1``).
+        objects: models to render (default: the embedded objects).
+        models_dir: a BOP ``models`` folder to render instead (copied to ``out_root/models``).
+        seed: random seed; with ``split`` it determines every image.
+        width, height, K: image size and ``(3, 3)`` camera (default: :data:`DEFAULT_K`,
+            scaled to the image size by :func:`default_intrinsics`).
+        min_objects, max_objects: range of the number of objects per image.
+        backgrounds: folder of background images (default: procedural backgrounds).
+        occlusion: ``"normal"`` or ``"heavy"`` (see :data:`OCCLUSION_PROFILES`).
+        allow_repeats: allow several instances of one object per image.
+        image_format: ``"jpg"`` (quality 95, as BOP's PBR splits) or ``"png"``.
+        images_per_scene: images per BOP scene folder.
+        workers: processes generating images in parallel (results do not depend on it).
+        flush_every: images between two atomic rewrites of the scene JSONs.
+        progress: show a tqdm progress bar.
+
+    Raises:
+        ValueError: bad arguments, or the split exists with different settings.
+        FileNotFoundError: ``models_dir`` or ``backgrounds`` does not exist.
+    """
+    if n < 1 or workers < 1 or flush_every < 1:
+        raise ValueError(f"n, workers and flush_every must be positive, got {n}, {workers}, {flush_every}")
+    if objects is not None and models_dir is not None:
+        raise ValueError("give objects or models_dir, not both")
+    models_path = Path(models_dir) if models_dir is not None else None
+    if models_path is not None:
+        objects = read_models(models_path)
+    objects = embedded_objects() if objects is None else list(objects)
+    if not objects:
+        raise ValueError("objects must not be empty")
+    if len({o.obj_id for o in objects}) != len(objects):
+        raise ValueError(f"objects have repeated ids: {[o.obj_id for o in objects]}")
+    settings = SynthSettings(
+        split=split, seed=int(seed), width=int(width), height=int(height),
+        K=tuple(float(v) for v in check_intrinsics(default_intrinsics(width, height) if K is None else K).reshape(9)),
+        min_objects=int(min_objects), max_objects=int(max_objects), occlusion=occlusion,
+        allow_repeats=bool(allow_repeats), image_format=image_format, images_per_scene=int(images_per_scene),
+        backgrounds=None if backgrounds is None else str(Path(backgrounds).resolve()),
+    )  # fmt: skip
+    background_source(settings.backgrounds)  # fail now, in this process, on a bad folder
+    out_root = Path(out_root)
+    split_dir = out_root / split
+    _check_or_write_config(split_dir, {**asdict(settings), "K": list(settings.K), "objects": _objects_signature(objects)})
+    _prepare_models(out_root / "models", objects, models_path)
+
+    books: dict[int, _SceneBook] = {}
+    todo = []
+    for index in range(n):
+        scene_id, im_id = settings.location(index)
+        book = books.get(scene_id) or books.setdefault(scene_id, _SceneBook(split_dir / f"{scene_id:06d}"))
+        if not book.is_complete(im_id):
+            todo.append(index)
+    skipped = n - len(todo)
+    bar = tqdm(total=n, initial=skipped, unit="img", desc=f"synth {split}", disable=not progress, dynamic_ncols=True)
+    try:
+        for record in _records((settings, objects), todo, split_dir, min(workers, max(len(todo), 1))):
+            scene_id, im_id = settings.location(record.index)
+            book = books[scene_id]
+            book.add(im_id, record)
+            if book.pending >= flush_every:
+                book.flush()
+            bar.update(1)
+    finally:
+        bar.close()
+        for book in books.values():
+            book.flush()
+    return SynthResult(split_dir=split_dir, generated=len(todo), skipped=skipped)

@@ -1,0 +1,413 @@
+"""Differentiable weighted PnP: ``weighted_pnp`` and the ``WeightedPnP`` module.
+
+See ``docs/pnp.md`` for the objective, the implicit gradient and the degenerate cases. In short:
+the forward pass runs batched Levenberg-Marquardt (:mod:`.lm`) from a weighted EPnP start
+(:mod:`.epnp`) or from a given pose; the backward pass differentiates the optimum by the
+implicit function theorem with the exact Hessian (:mod:`.reprojection`), or unrolls the
+iterations; ``backend="theseus"`` solves the same problem with theseus as a reference.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .epnp import weighted_epnp
+from .lm import levenberg_marquardt, spd_solve
+from .reprojection import (
+    exact_hessian,
+    gauss_newton_system,
+    gradient,
+    linearise,
+    point_distance,
+    retract,
+    step_size,
+    weighted_cost,
+)
+
+__all__ = ["PnPResult", "weighted_pnp", "WeightedPnP", "BACKENDS", "BACKWARD_MODES", "default_tol"]
+
+BACKENDS = ("native", "theseus")
+BACKWARD_MODES = ("implicit", "unroll")
+WEIGHT_EPS = 1e-6
+"""A correspondence counts as usable when its weight exceeds this fraction of the problem's largest weight."""
+SPREAD_EPS = 1e-10
+"""3D points are collinear when their second principal variance is below this fraction of the first."""
+MIN_POINTS = 4
+
+
+class PnPResult(NamedTuple):
+    """Output of :func:`weighted_pnp`.
+
+    Attributes:
+        R: rotations ``(B, 3, 3)``, object to camera (``x_cam = R @ X + t``).
+        t: translations ``(B, 3)``.
+        cost: ``sum w^2 ||proj(K, R x3d + t) - x2d||^2`` at the returned pose ``(B,)``; 0 for
+            degenerate problems.
+        converged: ``(B,)`` bool. Gradients flow only through converged problems.
+        covariance: ``(B, 6, 6)`` pose covariance in the tangent ``[omega, v]`` (left update of
+            the camera-frame points ``p -> Exp(omega) p + v``): ``cost / (n - 6) * A^-1`` with
+            ``A`` the Gauss-Newton matrix and ``n`` the number of weighted residuals; zeros where
+            not converged. Returned without gradient.
+    """
+
+    R: torch.Tensor
+    t: torch.Tensor
+    cost: torch.Tensor
+    converged: torch.Tensor
+    covariance: torch.Tensor
+
+
+class _Problem(NamedTuple):
+    """A batch of sanitised problems: inputs ``(B, M, 3)``, ``(B, M, 2)``, weights ``(B, M, 2)``, ``K (B, 3, 3)``."""
+
+    x3d: torch.Tensor
+    x2d: torch.Tensor
+    weight: torch.Tensor
+    K: torch.Tensor
+
+    def where(self, mask: torch.Tensor, other: "_Problem") -> "_Problem":
+        """Per problem, ``self`` where ``mask`` ``(B,)`` else ``other``."""
+        return _Problem(*(torch.where(mask.view((-1,) + (1,) * (a.dim() - 1)), a, b) for a, b in zip(self, other)))
+
+    def detach(self) -> "_Problem":
+        return _Problem(*(a.detach() for a in self))
+
+
+class _Prepared(NamedTuple):
+    """Problems ready for a solver.
+
+    Attributes:
+        problem: sanitised inputs (degenerate problems replaced by a well-posed dummy, unused
+            correspondences moved to the centroid with weight 0), differentiable.
+        valid: ``(B,)`` bool, not degenerate.
+        R_init, t_init: starting poses ``(B, 3, 3)``, ``(B, 3)``, detached.
+        R_fallback, t_fallback: poses returned for degenerate problems.
+        residual_count: number of weighted residuals per problem ``(B,)``.
+    """
+
+    problem: _Problem
+    valid: torch.Tensor
+    R_init: torch.Tensor
+    t_init: torch.Tensor
+    R_fallback: torch.Tensor
+    t_fallback: torch.Tensor
+    residual_count: torch.Tensor
+
+
+def default_tol(dtype: torch.dtype) -> float:
+    """Default step tolerance: ``1e-10`` in float64, ``1e-5`` in float32."""
+    return 1e-10 if dtype == torch.float64 else 1e-5
+
+
+# ----------------------------------------------------------------------------- input checks
+
+
+def _check_tensor(name: str, value: object, shape: tuple[int | None, ...], like: torch.Tensor | None) -> torch.Tensor:
+    """Check a tensor's type, shape (``None`` = any size), dtype and device against ``like``."""
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if value.dim() != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(value.shape)}")
+    if value.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"{name} must be float32 or float64, got {value.dtype}")
+    if like is not None and value.dtype != like.dtype:
+        raise ValueError(f"{name} has dtype {value.dtype} but x3d has {like.dtype}")
+    if like is not None and value.device != like.device:
+        raise ValueError(f"{name} is on {value.device} but x3d is on {like.device}")
+    return value
+
+
+def _check_inputs(x3d, x2d, weight, K, R0, t0):
+    """Validate shapes/dtypes; returns ``x3d, x2d, weight (B, M, 2), K (B, 3, 3), R0, t0``."""
+    x3d = _check_tensor("x3d", x3d, (None, None, 3), None)
+    B, M = x3d.shape[:2]
+    x2d = _check_tensor("x2d", x2d, (B, M, 2), x3d)
+    if isinstance(weight, torch.Tensor) and weight.dim() == 2:
+        weight = _check_tensor("weight", weight, (B, M), x3d)[..., None].expand(B, M, 2)
+    else:
+        weight = _check_tensor("weight", weight, (B, M, 2), x3d)
+    if isinstance(K, torch.Tensor) and K.dim() == 2:
+        K = _check_tensor("K", K, (3, 3), x3d).expand(B, 3, 3)
+    else:
+        K = _check_tensor("K", K, (B, 3, 3), x3d)
+    if (R0 is None) != (t0 is None):
+        raise ValueError("R0 and t0 must be given together")
+    if R0 is not None:
+        R0 = _check_tensor("R0", R0, (B, 3, 3), x3d)
+        t0 = _check_tensor("t0", t0, (B, 3), x3d)
+    return x3d, x2d, weight, K, R0, t0
+
+
+# ----------------------------------------------------------------------------- degeneracy
+
+
+def _dummy_problem(B: int, M: int, like: torch.Tensor) -> tuple[_Problem, torch.Tensor, torch.Tensor]:
+    """A well-posed, noise-free problem solved by ``R = I, t = (0, 0, 1)``, stand-in for degenerate ones."""
+    a = torch.arange(M, dtype=like.dtype, device=like.device) * (2 * math.pi / max(M, 1))
+    X = 0.1 * torch.stack([a.cos(), a.sin(), (2 * a).cos()], -1)
+    x = X[:, :2] / (X[:, 2:] + 1)
+    eye = torch.eye(3, dtype=like.dtype, device=like.device).expand(B, 3, 3)
+    t = torch.tensor([0.0, 0.0, 1.0], dtype=like.dtype, device=like.device).expand(B, 3)
+    problem = _Problem(X.expand(B, M, 3), x.expand(B, M, 2), torch.ones_like(x).expand(B, M, 2), eye)
+    return problem, eye, t
+
+
+def _finite(*tensors: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: every entry of every tensor (batch first) is finite."""
+    return torch.stack([torch.isfinite(v).flatten(1).all(-1) for v in tensors]).all(0)
+
+
+def _well_spread(x3d: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: the used 3D points (``used`` ``(B, M)``) are neither coincident nor collinear."""
+    x = x3d.to(torch.float64)
+    u = used.to(torch.float64)
+    centre = (u[..., None] * x).sum(1) / u.sum(1).clamp_min(1)[:, None]
+    centred = u[..., None] * (x - centre[:, None])
+    evals = torch.linalg.eigvalsh(centred.transpose(1, 2) @ centred)  # ascending
+    return (evals[:, 2] > 0) & (evals[:, 1] > SPREAD_EPS * evals[:, 2])
+
+
+def _usable_points(weight: torch.Tensor) -> torch.Tensor:
+    """``(B, M)`` bool: weight above ``WEIGHT_EPS`` of the problem's largest."""
+    w = weight.abs().amax(-1)
+    return (w > WEIGHT_EPS * w.amax(-1, keepdim=True)) & (w > 0)
+
+
+def _in_front(problem: _Problem, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``(B, M)`` bool: positive projective depth ``(K (R X + t))_z``."""
+    p = problem.x3d @ R.transpose(1, 2) + t[:, None]
+    return (p @ problem.K.transpose(1, 2))[..., 2] > 0
+
+
+def _drop_points(problem: _Problem, keep: torch.Tensor) -> _Problem:
+    """Zero the weight of points not in ``keep`` ``(B, M)`` and move them to the kept centroid.
+
+    A zero-weight point does not change the optimum; moving it keeps its (unused) residual and
+    Jacobian finite, so it contributes exact zeros to the gradients.
+    """
+    k = keep.to(problem.x3d.dtype)
+    centre = (k[..., None] * problem.x3d).sum(1) / k.sum(1).clamp_min(1)[:, None]
+    kk = keep[..., None]
+    return _Problem(
+        torch.where(kk, problem.x3d, centre[:, None].detach()),
+        torch.where(kk, problem.x2d, torch.zeros_like(problem.x2d)),
+        torch.where(kk, problem.weight, torch.zeros_like(problem.weight)),
+        problem.K,
+    )
+
+
+def _epnp_start(
+    problem: _Problem, usable: torch.Tensor, valid: torch.Tensor, R_other: torch.Tensor, t_other: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted EPnP on the valid problems (gathered), ``R_other, t_other`` for the others."""
+    idx = valid.nonzero().squeeze(1)
+    if idx.numel() == 0:
+        return R_other, t_other
+    subset = _Problem(*(v.index_select(0, idx) for v in _drop_points(problem, usable)))
+    R, t = weighted_epnp(*subset)
+    return R_other.index_copy(0, idx, R), t_other.index_copy(0, idx, t)
+
+
+def _prepare(raw: _Problem, R0: torch.Tensor | None, t0: torch.Tensor | None) -> _Prepared:
+    """Detect degenerate problems, sanitise the inputs and compute the starting poses."""
+    B, M = raw.x3d.shape[:2]
+    dummy, R_dummy, t_dummy = _dummy_problem(B, M, raw.x3d)
+    with torch.no_grad():
+        finite = _finite(*raw) if R0 is None else _finite(*raw, R0, t0)
+        usable = _usable_points(torch.where(finite[:, None, None], raw.weight, torch.zeros_like(raw.weight)))
+        x3d_used = torch.where(usable[..., None], raw.x3d, torch.zeros_like(raw.x3d))
+        valid = finite & (usable.sum(-1) >= MIN_POINTS) & _well_spread(x3d_used, usable)
+    problem = raw.where(valid, dummy)
+    with torch.no_grad():
+        if R0 is not None:
+            R_init, t_init = torch.where(valid[:, None, None], R0, R_dummy), torch.where(valid[:, None], t0, t_dummy)
+        else:
+            R_init, t_init = _epnp_start(problem.detach(), usable, valid, R_dummy, t_dummy)
+        front = _in_front(problem.detach(), R_init, t_init) & (problem.weight != 0).any(-1)
+        valid = valid & _finite(R_init, t_init) & ((front & usable).sum(-1) >= MIN_POINTS)
+        R_init = torch.where(valid[:, None, None], R_init, R_dummy)
+        t_init = torch.where(valid[:, None], t_init, t_dummy)
+    problem = _drop_points(problem.where(valid, dummy), front | ~valid[:, None])
+    if R0 is not None:
+        keep = _finite(R0, t0)
+        R_fallback = torch.where(keep[:, None, None], R0.detach(), R_dummy)
+        t_fallback = torch.where(keep[:, None], t0.detach(), t_dummy)
+    else:
+        R_fallback, t_fallback = R_dummy, t_dummy
+    residual_count = (_usable_points(problem.weight.detach())[..., None] & (problem.weight.detach() != 0)).sum((1, 2))
+    return _Prepared(problem, valid, R_init, t_init, R_fallback, t_fallback, residual_count)
+
+
+# ----------------------------------------------------------------------------- solve and differentiate
+
+
+def _stationary_tol(tol: float, dtype: torch.dtype) -> float:
+    """Largest exact-Newton step accepted at a converged optimum: ``max(100 tol, 10 sqrt(eps))``."""
+    return max(100 * tol, 10 * math.sqrt(torch.finfo(dtype).eps))
+
+
+def _hessian_is_definite(H: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: the Jacobi-scaled exact Hessian is positive definite beyond round-off."""
+    d = A.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(A.dtype).tiny).rsqrt()
+    scaled = d[:, :, None] * H * d[:, None, :]
+    rcond = 10 * torch.finfo(H.dtype).eps
+    eye = torch.eye(6, dtype=H.dtype, device=H.device)
+    _, info = torch.linalg.cholesky_ex(scaled - rcond * eye)
+    return (info == 0) & torch.isfinite(H).all(dim=(-1, -2))
+
+
+def _covariance(A: torch.Tensor, cost: torch.Tensor, residual_count: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """``cost / (n - 6) * A^-1`` ``(B, 6, 6)``; zeros where ``ok`` is false or ``n <= 6``."""
+    eye = torch.eye(6, dtype=A.dtype, device=A.device)
+    ok = ok & (residual_count > 6)
+    inv = torch.cholesky_inverse(torch.linalg.cholesky_ex(torch.where(ok[:, None, None], A, eye))[0])
+    variance = cost / (residual_count - 6).clamp_min(1).to(cost.dtype)
+    return torch.where(ok[:, None, None], variance[:, None, None] * inv, torch.zeros_like(A))
+
+
+def _solve_native(prep: _Prepared, backward: str, max_iters: int, tol: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Levenberg-Marquardt from the starting poses; differentiable iterates when unrolling."""
+    problem = prep.problem if backward == "unroll" else prep.problem.detach()
+    with torch.set_grad_enabled(backward == "unroll" and torch.is_grad_enabled()):
+        lm = levenberg_marquardt(*problem, prep.R_init, prep.t_init, prep.valid, max_iters, tol)
+    return lm.R, lm.t, lm.converged
+
+
+def _finalise(
+    prep: _Prepared, R: torch.Tensor, t: torch.Tensor, solver_converged: torch.Tensor, implicit: bool, tol: float
+) -> PnPResult:
+    """Check the optimum, attach the gradients and assemble the result.
+
+    With ``implicit``, the returned pose is ``retract((R, t), -H^-1 g(inputs))`` where ``H`` is
+    the exact Hessian at ``(R, t)`` held constant and ``g`` the objective's gradient as a
+    function of the inputs: its value is one Newton step from the optimum and its derivative
+    is exactly the implicit-function-theorem derivative ``-H^-1 dg/dinputs``.
+    """
+    problem = prep.problem
+    with torch.no_grad():
+        fixed = problem.detach()
+        lin = linearise(*fixed, R.detach(), t.detach())
+        A, g = gauss_newton_system(lin)
+        H = exact_hessian(lin, A)
+        newton, solved = spd_solve(H, -g)
+        stationary = solved & (step_size(newton, point_distance(fixed.x3d, R, t)) <= _stationary_tol(tol, A.dtype))
+        converged = prep.valid & solver_converged & _hessian_is_definite(H, A) & stationary
+    graded = problem.where(converged, problem.detach())
+    if implicit:
+        needs_grad = torch.is_grad_enabled() and any(v.requires_grad for v in problem)
+        g_inputs = gradient(linearise(*graded, R.detach(), t.detach())) if needs_grad else g
+        xi, _ = spd_solve(torch.where(converged[:, None, None], H, torch.eye(6, dtype=H.dtype, device=H.device)), -g_inputs)
+        R, t = retract(R.detach(), t.detach(), torch.where(converged[:, None], xi, torch.zeros_like(xi)))
+    else:
+        R = torch.where(converged[:, None, None], R, R.detach())
+        t = torch.where(converged[:, None], t, t.detach())
+    R = torch.where(prep.valid[:, None, None], R, prep.R_fallback)
+    t = torch.where(prep.valid[:, None], t, prep.t_fallback)
+    cost = weighted_cost(graded.x3d, graded.x2d, graded.weight, graded.K, R, t)
+    cost = torch.where(prep.valid, cost, torch.zeros_like(cost))
+    covariance = _covariance(A, cost.detach(), prep.residual_count, converged)
+    return PnPResult(R, t, cost, converged, covariance)
+
+
+def weighted_pnp(
+    x3d: torch.Tensor,
+    x2d: torch.Tensor,
+    weight: torch.Tensor,
+    K: torch.Tensor,
+    R0: torch.Tensor | None = None,
+    t0: torch.Tensor | None = None,
+    *,
+    backend: str = "native",
+    backward: str = "implicit",
+    max_iters: int = 50,
+    tol: float | None = None,
+) -> PnPResult:
+    """Solve a batch of weighted PnP problems, differentiably.
+
+    Minimises ``sum_m w_m^2 ||proj(K, R x3d_m + t) - x2d_m||^2`` over ``(R, t)`` per problem.
+
+    Args:
+        x3d: object points ``(B, M, 3)`` (float32 or float64; every input shares dtype and device).
+        x2d: pixels ``(B, M, 2)``.
+        weight: weights ``(B, M)``, or ``(B, M, 2)`` for one weight per image coordinate; they
+            enter squared, and zero-weight correspondences are ignored.
+        K: intrinsics ``(B, 3, 3)`` or one ``(3, 3)`` for the whole batch.
+        R0: optional starting rotations ``(B, 3, 3)``; with ``t0``, replaces the weighted EPnP start.
+        t0: optional starting translations ``(B, 3)``.
+        backend: ``"native"`` or ``"theseus"`` (needs the optional ``theseus-ai`` package).
+        backward: ``"implicit"`` (implicit function theorem, exact Hessian) or ``"unroll"``
+            (differentiate the iterations).
+        max_iters: Levenberg-Marquardt iteration cap.
+        tol: scale-free step tolerance; ``None`` for :func:`default_tol` of the dtype.
+
+    Returns:
+        :class:`PnPResult`. Degenerate problems (fewer than 4 usable correspondences, coincident
+        or collinear 3D points, all-zero weights, fewer than 4 points in front of the camera
+        at the start, non-finite inputs) and problems that do not converge get
+        ``converged=False`` and zero gradients; degenerate ones return ``(R0, t0)`` when given
+        and finite, else ``R = I, t = (0, 0, 1)``.
+
+    Raises:
+        ValueError: on a wrong shape, dtype, device or option, naming the argument.
+    """
+    _check_options(backend, backward, max_iters, tol)
+    x3d, x2d, weight, K, R0, t0 = _check_inputs(x3d, x2d, weight, K, R0, t0)
+    tol = default_tol(x3d.dtype) if tol is None else float(tol)
+    prep = _prepare(_Problem(x3d, x2d, weight, K), R0, t0)
+    if backend == "theseus":
+        from .theseus_backend import solve_theseus
+
+        R, t, solver_converged = solve_theseus(prep.problem, prep.R_init, prep.t_init, prep.valid, backward, max_iters, tol)
+        return _finalise(prep, R, t, solver_converged, implicit=False, tol=tol)
+    R, t, solver_converged = _solve_native(prep, backward, max_iters, tol)
+    return _finalise(prep, R, t, solver_converged, implicit=backward == "implicit", tol=tol)
+
+
+def _check_options(backend: str, backward: str, max_iters: int, tol: float | None) -> None:
+    """Raise ``ValueError`` naming the option that is out of range."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backward not in BACKWARD_MODES:
+        raise ValueError(f"backward must be one of {BACKWARD_MODES}, got {backward!r}")
+    if isinstance(max_iters, bool) or not isinstance(max_iters, int) or max_iters < 1:
+        raise ValueError(f"max_iters must be a positive int, got {max_iters!r}")
+    if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive finite number or None, got {tol!r}")
+
+
+class WeightedPnP(nn.Module):
+    """``nn.Module`` around :func:`weighted_pnp` with fixed solver options.
+
+    Args:
+        backend: ``"native"`` or ``"theseus"``.
+        backward: ``"implicit"`` or ``"unroll"``.
+        max_iters: Levenberg-Marquardt iteration cap.
+        tol: scale-free step tolerance (``None``: per-dtype default).
+    """
+
+    def __init__(self, backend: str = "native", max_iters: int = 50, tol: float | None = None, backward: str = "implicit"):
+        super().__init__()
+        _check_options(backend, backward, max_iters, tol)
+        self.backend, self.backward, self.max_iters, self.tol = backend, backward, max_iters, tol
+
+    def forward(
+        self,
+        x3d: torch.Tensor,
+        x2d: torch.Tensor,
+        weight: torch.Tensor,
+        K: torch.Tensor,
+        R0: torch.Tensor | None = None,
+        t0: torch.Tensor | None = None,
+    ) -> PnPResult:
+        """See :func:`weighted_pnp`."""
+        return weighted_pnp(
+            x3d, x2d, weight, K, R0, t0, backend=self.backend, backward=self.backward, max_iters=self.max_iters, tol=self.tol
+        )
+
+    def extra_repr(self) -> str:
+        return f"backend={self.backend!r}, backward={self.backward!r}, max_iters={self.max_iters}, tol={self.tol}"

@@ -1,0 +1,102 @@
+"""Closed-form reprojection derivatives, the fused cost, the retraction and weighted EPnP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from e2e_segpose.geometry import axis_angle_to_rotation_matrix, project_points
+from e2e_segpose.layers.epnp import weighted_epnp
+from e2e_segpose.layers.reprojection import exact_hessian, gauss_newton_system, linearise, retract, weighted_cost
+from e2e_segpose.layers.synthetic import random_pnp_problems
+
+F64 = torch.float64
+
+
+def _general_problem(B: int = 3, M: int = 7):
+    """A problem with a general camera (skew, non-standard last row) and non-zero residuals."""
+    g = torch.Generator().manual_seed(0)
+    x3d = 0.1 * torch.randn(B, M, 3, generator=g, dtype=F64)
+    K = torch.tensor([[500.0, 2.0, 320.0], [0.0, 510.0, 240.0], [1e-3, 2e-3, 1.0]], dtype=F64).expand(B, 3, 3)
+    R = axis_angle_to_rotation_matrix(torch.randn(B, 3, generator=g, dtype=F64))
+    t = torch.tensor([0.1, -0.05, 1.0], dtype=F64).expand(B, 3)
+    x2d = 250 + 100 * torch.rand(B, M, 2, generator=g, dtype=F64)
+    w = torch.rand(B, M, 2, generator=g, dtype=F64)
+    return x3d, x2d, w, K, R, t
+
+
+def _half_cost_at(xi: torch.Tensor, b: int, x3d, x2d, w, K, R, t) -> torch.Tensor:
+    """``f / 2`` of problem ``b`` at the left-perturbed pose ``Exp(omega) R, Exp(omega) t + v``."""
+    dR = axis_angle_to_rotation_matrix(xi[:3])
+    return 0.5 * weighted_cost(x3d[b : b + 1], x2d[b : b + 1], w[b : b + 1], K[b : b + 1], (dR @ R[b])[None], (dR @ t[b] + xi[3:])[None])[0]
+
+
+def test_gradient_and_exact_hessian_match_autodiff():
+    x3d, x2d, w, K, R, t = _general_problem()
+    lin = linearise(x3d, x2d, w, K, R, t)
+    A, g = gauss_newton_system(lin)
+    H = exact_hessian(lin, A)
+    zero = torch.zeros(6, dtype=F64)
+    for b in range(x3d.shape[0]):
+        g_ref = torch.func.grad(_half_cost_at)(zero, b, x3d, x2d, w, K, R, t)
+        H_ref = torch.func.hessian(_half_cost_at)(zero, b, x3d, x2d, w, K, R, t)
+        torch.testing.assert_close(g[b], g_ref, rtol=1e-12, atol=1e-12 * g_ref.abs().max().item())
+        torch.testing.assert_close(H[b], H_ref, rtol=1e-12, atol=1e-12 * H_ref.abs().max().item())
+        # the residual term matters here: Gauss-Newton alone is far from the Hessian
+        assert (A[b] - H_ref).abs().max() > 1e-2 * H_ref.abs().max()
+
+
+def test_weighted_cost_matches_geometry_projection_and_linearised_residuals():
+    x3d, x2d, w, K, R, t = _general_problem()
+    expected = (w * (project_points(x3d, K, R, t) - x2d)).square().sum((1, 2))
+    torch.testing.assert_close(weighted_cost(x3d, x2d, w, K, R, t), expected, rtol=1e-13, atol=0)
+    lin = linearise(x3d, x2d, w, K, R, t)
+    torch.testing.assert_close(lin.residual.square().sum((1, 2)), expected, rtol=1e-13, atol=0)
+
+
+def test_weighted_cost_is_infinite_when_a_weighted_point_is_behind_the_camera():
+    x3d = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, -2.0]]], dtype=F64)
+    K, R = torch.eye(3, dtype=F64)[None], torch.eye(3, dtype=F64)[None]
+    t = torch.tensor([[0.0, 0.0, 1.0]], dtype=F64)
+    x2d = torch.zeros(1, 2, 2, dtype=F64)
+    w = torch.ones(1, 2, 2, dtype=F64)
+    assert torch.isinf(weighted_cost(x3d, x2d, w, K, R, t, min_depth=0.0)).all()
+    w[:, 1] = 0  # the point behind no longer counts
+    assert weighted_cost(x3d, x2d, w, K, R, t, min_depth=0.0).item() == 0.0
+
+
+def test_retract_is_a_left_update_of_the_camera_points():
+    x3d, _, _, _, R, t = _general_problem()
+    xi = torch.tensor([[0.1, -0.2, 0.3, 0.01, 0.02, -0.03]], dtype=F64).expand(3, 6)
+    R2, t2 = retract(R, t, xi)
+    dR = axis_angle_to_rotation_matrix(xi[:, :3])
+    p = x3d @ R.transpose(1, 2) + t[:, None]
+    torch.testing.assert_close(x3d @ R2.transpose(1, 2) + t2[:, None], p @ dR.transpose(1, 2) + xi[:, None, 3:])
+    torch.testing.assert_close(R2 @ R2.transpose(1, 2), torch.eye(3, dtype=F64).expand(3, 3, 3))
+
+
+@pytest.mark.parametrize("points", [5, 8, 80])
+@pytest.mark.parametrize("planar", [False, True])
+def test_epnp_recovers_the_pose_from_noise_free_points(rng, points, planar):
+    P = random_pnp_problems(rng, 64, keypoints=points, noise_px=0.0)
+    x3d = P.x3d.clone()
+    if planar:
+        x3d[..., 2] = 0
+    x2d = project_points(x3d, P.K, P.R, P.t)
+    w = P.weight[..., None].expand(-1, -1, 2)
+    R, t = weighted_epnp(x3d, x2d, w, P.K)
+    tol = 1e-6 if planar else 1e-9
+    torch.testing.assert_close(R, P.R, rtol=0, atol=tol)
+    torch.testing.assert_close(t, P.t, rtol=0, atol=tol)
+
+
+def test_epnp_ignores_zero_weight_outliers(rng):
+    P = random_pnp_problems(rng, 16, keypoints=10, noise_px=0.0)
+    x2d = P.x2d.clone()
+    x2d[:, :3] += 200.0  # gross outliers ...
+    w = P.weight[..., None].expand(-1, -1, 2).clone()
+    w[:, :3] = 0  # ... that carry no weight
+    R, t = weighted_epnp(P.x3d, x2d, w, P.K)
+    torch.testing.assert_close(R, P.R, rtol=0, atol=1e-9)
+    torch.testing.assert_close(t, P.t, rtol=0, atol=1e-9)
