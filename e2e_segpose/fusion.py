@@ -59,10 +59,14 @@ __all__ = [
     "estimate_poses",
 ]
 
-STRATEGY_FORMS = "'NF', 'HC', 'B-<n>' with an integer n >= 1 (e.g. 'B-10'), 'oracle' (case-insensitive)"
+STRATEGY_FORMS = (
+    "'NF', 'HC', 'B-<n>' with an integer n >= 1 (e.g. 'B-10'), 'oracle', "
+    "'wpnp' or 'wpnp-<n>' (B-n RANSAC-EPnP refined by the weighted PnP; n = 10 by default) (case-insensitive)"
+)
 """The strategy names :func:`parse_strategy` accepts."""
 
 _B_N = re.compile(r"^b-(\d+)$")
+_WPNP_N = re.compile(r"^wpnp(?:-(\d+))?$")
 
 
 # --------------------------------------------------------------------------------------------
@@ -74,20 +78,25 @@ class Strategy:
     """A candidate-selection strategy.
 
     Attributes:
-        kind: ``"NF"`` (no fusion), ``"HC"`` (highest confidence), ``"B"`` (n most confident)
-            or ``"oracle"`` (closest to the ground truth).
-        n: candidates per keypoint for ``"B"`` (1 for the others).
+        kind: ``"NF"`` (no fusion), ``"HC"`` (highest confidence), ``"B"`` (n most confident),
+            ``"oracle"`` (closest to the ground truth) or ``"wpnp"`` (``B-n`` RANSAC-EPnP, then
+            the weighted PnP over all the instance's candidates; :mod:`e2e_segpose.wpnp`).
+        n: candidates per keypoint for ``"B"`` and the ``"wpnp"`` start (1 for the others).
     """
 
-    kind: Literal["NF", "HC", "B", "oracle"]
+    kind: Literal["NF", "HC", "B", "oracle", "wpnp"]
     n: int = 1
 
     def __str__(self) -> str:
-        return f"B-{self.n}" if self.kind == "B" else self.kind
+        if self.kind == "B":
+            return f"B-{self.n}"
+        if self.kind == "wpnp":
+            return "wpnp" if self.n == 10 else f"wpnp-{self.n}"
+        return self.kind
 
 
 def parse_strategy(strategy: str | Strategy) -> Strategy:
-    """Parse ``"NF"``, ``"HC"``, ``"B-10"``, ``"b-5"``, ``"oracle"`` (case-insensitive).
+    """Parse ``"NF"``, ``"HC"``, ``"B-10"``, ``"b-5"``, ``"oracle"``, ``"wpnp"``, ``"wpnp-5"`` (case-insensitive).
 
     Raises:
         ValueError: for any other name, listing the valid forms.
@@ -102,6 +111,9 @@ def parse_strategy(strategy: str | Strategy) -> Strategy:
     match = _B_N.match(name)
     if match and int(match.group(1)) >= 1:
         return Strategy("B", int(match.group(1)))
+    match = _WPNP_N.match(name)
+    if match and int(match.group(1) or 10) >= 1:
+        return Strategy("wpnp", int(match.group(1) or 10))
     raise ValueError(f"unknown fusion strategy {strategy!r}; valid forms: {STRATEGY_FORMS}")
 
 
@@ -404,7 +416,7 @@ def select_correspondences(
     device = instance.keypoints.device
     x3d = _as_tensor(keypoints_3d, "keypoints_3d", (num_kp, 3), device)
     kp_index = torch.arange(num_kp, device=device)
-    if strategy.kind in ("B", "HC"):
+    if strategy.kind in ("B", "HC", "wpnp"):  # wpnp: the B-n selection that initialises it
         n = min(strategy.n, num_cells)
         # A stable descending sort gives the authors' rounds of "argmax, then remove" exactly.
         values, order = torch.sort(instance.confidences.detach(), dim=0, descending=True, stable=True)
@@ -586,7 +598,8 @@ def estimate_poses(
         camera_K: ``(3, 3)`` or ``(B, 3, 3)`` intrinsics of the ``image_size`` image(s).
         image_size: ``(W, H)`` of the image the poses refer to, pixels (the network input may
             be a resized version of it).
-        strategy: ``"NF"``, ``"HC"``, ``"B-n"`` (any n >= 1) or ``"oracle"``; case-insensitive.
+        strategy: ``"NF"``, ``"HC"``, ``"B-n"`` (any n >= 1), ``"oracle"`` or ``"wpnp"``
+            (``"wpnp-n"``); case-insensitive.
         obj_ids: ``K`` object ids of the classes (default ``1..K``).
         single_instance: at most one instance per class; with the default ``config`` this is
             exactly the authors' fusion.
@@ -629,18 +642,22 @@ def estimate_poses(
         for corr in corrs:
             solution = ransac_epnp(corr, cameras[b], seed=seed, config=config)
             if solution is not None:
-                poses.append(
-                    PoseEstimate(
-                        obj_id=corr.obj_id,
-                        R=solution.R,
-                        t=solution.t,
-                        score=corr.instance.score,
-                        class_index=corr.instance.class_index,
-                        num_correspondences=len(corr),
-                        inliers=solution.inliers,
-                    )
+                estimate = PoseEstimate(
+                    obj_id=corr.obj_id,
+                    R=solution.R,
+                    t=solution.t,
+                    score=corr.instance.score,
+                    class_index=corr.instance.class_index,
+                    num_correspondences=len(corr),
+                    inliers=solution.inliers,
                 )
-        results.append(poses)
+                poses.append((estimate, corr.instance))
+        if strategy.kind == "wpnp":
+            from e2e_segpose.wpnp import refine_estimates  # imports fusion: resolved at call time
+
+            results.append(refine_estimates(poses, kp3d, cameras[b]))
+        else:
+            results.append([estimate for estimate, _ in poses])
     return results
 
 

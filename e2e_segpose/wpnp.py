@@ -1,0 +1,141 @@
+"""The ``wpnp`` inference strategy and the pieces the end-to-end mode shares with it.
+
+``wpnp`` = ``B-n`` selection and seeded RANSAC-EPnP (the baseline) for a starting pose, then
+:func:`e2e_segpose.layers.weighted_pnp` over *all* the instance's candidates (every cell x
+keypoint), each weighted by its predicted confidence. The weighted PnP minimises
+``sum_m w_m^2 ||proj(K, R X_m + t) - x_m||^2`` from the RANSAC pose; where it does not converge
+the RANSAC pose is kept.
+
+Weights are normalised per instance to mean 1 over its candidates (:func:`normalise_weights`):
+the optimum does not depend on a common scale of the weights, and the normalisation keeps the
+problem's conditioning (and the end-to-end gradients) independent of how confident the network
+is overall, so confidences can neither collapse nor explode through the pose loss.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from e2e_segpose.fusion import InstanceCells, PoseEstimate
+from e2e_segpose.layers import PnPResult, weighted_pnp
+from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
+
+__all__ = ["instance_from_cells", "padded_candidates", "normalise_weights", "refine_poses", "refine_estimates"]
+
+
+def instance_from_cells(output: SegPoseOutput, image: int, cells: torch.Tensor, class_index: int, image_size: tuple[float, float]) -> InstanceCells:
+    """The candidates of the given cells of one image (keeps the autograd graph).
+
+    Args:
+        output: network output for a batch.
+        image: batch index.
+        cells: ``(C,)`` int64 flat (row-major) grid indices.
+        class_index: network class of the instance (1-based).
+        image_size: ``(W, H)`` of the image the keypoints are expressed in, pixels.
+    """
+    s_h, s_w = output.grid_size
+    num_kp = output.kp_offsets.shape[1]
+    scale = torch.tensor(image_size, dtype=output.kp_offsets.dtype, device=output.kp_offsets.device)
+    keypoints = output.keypoints()[image].permute(2, 3, 0, 1).reshape(s_h * s_w, num_kp, 2)[cells] * scale
+    confidences = output.confidences()[image].permute(1, 2, 0).reshape(s_h * s_w, num_kp)[cells]
+    probs = output.seg_probs()[image, class_index].reshape(-1)[cells]
+    centres = (cell_centres(s_h, s_w, device=scale.device, dtype=scale.dtype) / KEYPOINT_SCALE).flatten(1).T[cells] * scale
+    return InstanceCells(class_index, (s_h, s_w), cells, keypoints, confidences, probs, centres)
+
+
+def padded_candidates(instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every cell x keypoint candidate of each instance, zero-padded into one batch.
+
+    Args:
+        instances: ``I`` instances with ``C_i`` cells and N keypoints each.
+        keypoints_3d: per instance, ``(N, 3)`` object keypoints (metres).
+
+    Returns:
+        ``x3d (I, M, 3)``, ``x2d (I, M, 2)`` pixels and ``weight (I, M)`` confidences, with
+        ``M = max C_i N``; padding has weight 0 (ignored by the weighted PnP).
+    """
+    if not instances:
+        raise ValueError("instances must not be empty")
+    like = instances[0].keypoints
+    sizes = [inst.num_cells * inst.keypoints.shape[1] for inst in instances]
+    M = max(sizes)
+    x3d = like.new_zeros(len(instances), M, 3)
+    x2d = like.new_zeros(len(instances), M, 2)
+    weight = like.new_zeros(len(instances), M)
+    for i, (inst, kp3d, m) in enumerate(zip(instances, keypoints_3d, sizes)):
+        x3d[i, :m] = kp3d.to(like).repeat(inst.num_cells, 1)
+        x2d[i, :m] = inst.keypoints.reshape(-1, 2)
+        weight[i, :m] = inst.confidences.reshape(-1)
+    return x3d, x2d, weight
+
+
+def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """``weight (I, M)`` divided by its mean over each row's non-zero entries (mean 1 per instance)."""
+    used = weight > 0
+    mean = (weight * used).sum(-1, keepdim=True) / used.sum(-1, keepdim=True).clamp_min(1)
+    return weight / mean.clamp_min(eps)
+
+
+def refine_poses(
+    instances: Sequence[InstanceCells],
+    keypoints_3d: Sequence[torch.Tensor],
+    R0: torch.Tensor,
+    t0: torch.Tensor,
+    K: torch.Tensor,
+    *,
+    max_iters: int = 50,
+) -> PnPResult:
+    """Weighted PnP over all candidates of each instance, from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
+
+    ``K`` is ``(3, 3)`` or ``(I, 3, 3)``. Runs in float64; differentiable w.r.t. the instances'
+    keypoints and confidences (implicit gradients).
+    """
+    x3d, x2d, weight = padded_candidates(instances, keypoints_3d)
+    dtype = torch.float64
+    return weighted_pnp(
+        x3d.to(dtype),
+        x2d.to(dtype),
+        normalise_weights(weight.to(dtype)),
+        K.to(x3d.device, dtype),
+        R0.to(x3d.device, dtype),
+        t0.to(x3d.device, dtype),
+        max_iters=max_iters,
+    )
+
+
+def refine_estimates(
+    estimates: Sequence[tuple[PoseEstimate, InstanceCells]], keypoints_3d: np.ndarray, K: np.ndarray
+) -> list[PoseEstimate]:
+    """The ``wpnp`` stage of :func:`e2e_segpose.fusion.estimate_poses` for one image.
+
+    Args:
+        estimates: the RANSAC-EPnP estimates with the instance each came from.
+        keypoints_3d: ``(K, N, 3)`` class keypoints, metres.
+        K: ``(3, 3)`` camera of the image the keypoints are expressed in.
+
+    Returns:
+        The estimates with refined poses where the weighted PnP converged.
+    """
+    if not estimates:
+        return []
+    instances = [inst for _, inst in estimates]
+    kp3d = [torch.from_numpy(keypoints_3d[inst.class_index - 1]) for inst in instances]
+    R0 = torch.from_numpy(np.stack([e.R for e, _ in estimates]))
+    t0 = torch.from_numpy(np.stack([e.t for e, _ in estimates]))
+    with torch.no_grad():
+        result = refine_poses(instances, kp3d, R0, t0, torch.from_numpy(np.asarray(K, dtype=np.float64)))
+    refined = []
+    for i, (estimate, inst) in enumerate(estimates):
+        if bool(result.converged[i]):
+            estimate = replace(
+                estimate,
+                R=result.R[i].numpy().copy(),
+                t=result.t[i].numpy().copy(),
+                num_correspondences=inst.num_cells * inst.keypoints.shape[1],
+            )
+        refined.append(estimate)
+    return refined

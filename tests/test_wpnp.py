@@ -1,0 +1,81 @@
+"""The ``wpnp`` strategy: B-n RANSAC-EPnP refined by the weighted PnP over all candidates."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from e2e_segpose.fusion import Strategy, detect_instances, estimate_poses, parse_strategy
+from e2e_segpose.geometry import project_points
+from e2e_segpose.wpnp import instance_from_cells, normalise_weights, padded_candidates
+from test_fusion import BOX, CAMERA, IMAGE_SIZE, one_object_scene
+
+
+def test_wpnp_names():
+    assert parse_strategy("wpnp") == Strategy("wpnp", 10)
+    assert parse_strategy("WPnP-5") == Strategy("wpnp", 5)
+    assert str(parse_strategy("wpnp")) == "wpnp" and str(parse_strategy("wpnp-3")) == "wpnp-3"
+
+
+def _reprojection_error(R, t, R_gt, t_gt) -> float:
+    return float(np.linalg.norm(project_points(BOX, CAMERA, R, t) - project_points(BOX, CAMERA, R_gt, t_gt), axis=1).mean())
+
+
+def test_wpnp_recovers_the_pose_and_uses_every_candidate():
+    scene, R, t, kp, rows, cols = one_object_scene(np.random.default_rng(3))
+    output = scene.output()
+    [[estimate]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp")
+    cells = (rows.stop - rows.start) * (cols.stop - cols.start)
+    assert estimate.num_correspondences == cells * len(BOX)
+    assert _reprojection_error(estimate.R, estimate.t, R, t) < 0.2
+
+
+def test_wpnp_averages_noise_better_than_b10():
+    """With many equally noisy cells, weighting all of them beats keeping 10 per keypoint."""
+    wins, errors = 0, []
+    for seed in range(6):
+        scene, R, t, kp, rows, cols = one_object_scene(np.random.default_rng(seed))
+        scene.paint(1, kp, rows, cols, noise_px=4.0)
+        output = scene.output()
+        err = {s: _reprojection_error(*(lambda e: (e.R, e.t))(estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, s)[0][0]), R, t) for s in ("B-10", "wpnp")}
+        wins += err["wpnp"] < err["B-10"]
+        errors.append(err)
+    assert wins >= 5, errors
+    assert np.mean([e["wpnp"] for e in errors]) < 0.7 * np.mean([e["B-10"] for e in errors])
+
+
+def test_low_confidence_outliers_barely_move_the_weighted_pose():
+    scene, R, t, kp, rows, cols = one_object_scene(np.random.default_rng(1))
+    bad = np.zeros((scene.s_h, scene.s_w), dtype=bool)
+    bad[rows.start : rows.start + 2, cols] = True
+    scene.corrupt(bad, error_px=40.0, conf_logit=-7.0)  # s ~ 1e-3
+    [[estimate]] = estimate_poses(scene.output(), BOX[None], CAMERA, IMAGE_SIZE, "wpnp")
+    assert _reprojection_error(estimate.R, estimate.t, R, t) < 0.5
+
+
+def test_instance_from_cells_matches_detection_and_keeps_gradients():
+    scene, *_ = one_object_scene(np.random.default_rng(2))
+    output = scene.output()
+    output.kp_offsets.requires_grad_(True)
+    output.conf_logits.requires_grad_(True)
+    [[detected]] = detect_instances(output, IMAGE_SIZE)
+    rebuilt = instance_from_cells(output, 0, detected.cells, detected.class_index, IMAGE_SIZE)
+    torch.testing.assert_close(rebuilt.keypoints, detected.keypoints)
+    torch.testing.assert_close(rebuilt.confidences, detected.confidences)
+    torch.testing.assert_close(rebuilt.cell_centres, detected.cell_centres)
+    x3d, x2d, w = padded_candidates([rebuilt, rebuilt], [torch.from_numpy(BOX)] * 2)
+    (x2d.sum() + w.sum()).backward()
+    assert output.kp_offsets.grad.abs().sum() > 0 and output.conf_logits.grad.abs().sum() > 0
+
+
+def test_padding_and_weight_normalisation():
+    scene, *_ = one_object_scene(np.random.default_rng(4))
+    [[inst]] = detect_instances(scene.output(), IMAGE_SIZE)
+    small = instance_from_cells(scene.output(), 0, inst.cells[:3], 1, IMAGE_SIZE)
+    x3d, x2d, w = padded_candidates([inst, small], [torch.from_numpy(BOX)] * 2)
+    n = len(BOX)
+    assert x2d.shape == (2, inst.num_cells * n, 2)
+    assert (w[1, 3 * n :] == 0).all() and (w[1, : 3 * n] > 0).all()
+    torch.testing.assert_close(x3d[1, n : 2 * n], torch.from_numpy(BOX).float())
+    wn = normalise_weights(torch.tensor([[2.0, 4.0, 0.0], [1.0, 1.0, 1.0]]))
+    torch.testing.assert_close(wn, torch.tensor([[2 / 3, 4 / 3, 0.0], [1.0, 1.0, 1.0]]))
