@@ -25,7 +25,15 @@ from typing import NamedTuple
 
 import torch
 
-from .reprojection import exact_hessian, gauss_newton_system, linearise, point_distance, retract, step_size, weighted_cost
+from .reprojection import (
+    exact_hessian,
+    gauss_newton_system,
+    linearise,
+    point_distance,
+    retract,
+    step_size,
+    weighted_cost,
+)
 
 __all__ = ["LMResult", "levenberg_marquardt", "spd_solve"]
 
@@ -42,16 +50,12 @@ class LMResult(NamedTuple):
     Attributes:
         R: rotations ``(B, 3, 3)``.
         t: translations ``(B, 3)``.
-        cost: objective at ``(R, t)`` ``(B,)`` (``inf`` where the start was infeasible).
-        converged: ``(B,)`` bool, the step criterion was met.
-        iterations: number of iterations run (the slowest problem's).
+        converged: ``(B,)`` bool, the stopping criterion was met.
     """
 
     R: torch.Tensor
     t: torch.Tensor
-    cost: torch.Tensor
     converged: torch.Tensor
-    iterations: int
 
 
 def spd_solve(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,11 +123,9 @@ def levenberg_marquardt(
         converged = torch.zeros_like(active)
         damping = torch.full_like(cost, _DAMPING_INIT)
         grow = torch.full_like(cost, 2.0)
-    iterations = 0
-    for iterations in range(1, max_iters + 1):
+    for _ in range(max_iters):
         idx = active.nonzero().squeeze(1)
         if idx.numel() == 0:
-            iterations -= 1
             break
         problem = [v.index_select(0, idx) for v in (x3d, x2d, weight, K)]
         R_a, t_a = R.index_select(0, idx), t.index_select(0, idx)
@@ -136,7 +138,7 @@ def levenberg_marquardt(
             grow = grow.index_copy(0, idx, state.grow)
             converged = converged.index_copy(0, idx, state.converged)
             active = active.index_copy(0, idx, state.active)
-    return LMResult(R, t, cost, converged, iterations)
+    return LMResult(R, t, converged)
 
 
 class _Step(NamedTuple):

@@ -10,7 +10,7 @@ iterations; ``backend="theseus"`` solves the same problem with theseus as a refe
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import nn
@@ -122,7 +122,10 @@ def _check_tensor(name: str, value: object, shape: tuple[int | None, ...], like:
     return value
 
 
-def _check_inputs(x3d, x2d, weight, K, R0, t0):
+_Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]
+
+
+def _check_inputs(x3d: object, x2d: object, weight: object, K: object, R0: object, t0: object) -> _Inputs:
     """Validate shapes/dtypes; returns ``x3d, x2d, weight (B, M, 2), K (B, 3, 3), R0, t0``."""
     x3d = _check_tensor("x3d", x3d, (None, None, 3), None)
     B, M = x3d.shape[:2]
@@ -270,7 +273,9 @@ def _covariance(A: torch.Tensor, cost: torch.Tensor, residual_count: torch.Tenso
     return torch.where(ok[:, None, None], variance[:, None, None] * inv, torch.zeros_like(A))
 
 
-def _solve_native(prep: _Prepared, backward: str, max_iters: int, tol: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _solve_native(
+    prep: _Prepared, backward: str, max_iters: int, tol: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Levenberg-Marquardt from the starting poses; differentiable iterates when unrolling."""
     problem = prep.problem if backward == "unroll" else prep.problem.detach()
     with torch.set_grad_enabled(backward == "unroll" and torch.is_grad_enabled()):
@@ -301,7 +306,8 @@ def _finalise(
     if implicit:
         needs_grad = torch.is_grad_enabled() and any(v.requires_grad for v in problem)
         g_inputs = gradient(linearise(*graded, R.detach(), t.detach())) if needs_grad else g
-        xi, _ = spd_solve(torch.where(converged[:, None, None], H, torch.eye(6, dtype=H.dtype, device=H.device)), -g_inputs)
+        eye = torch.eye(6, dtype=H.dtype, device=H.device)
+        xi, _ = spd_solve(torch.where(converged[:, None, None], H, eye), -g_inputs)
         R, t = retract(R.detach(), t.detach(), torch.where(converged[:, None], xi, torch.zeros_like(xi)))
     else:
         R = torch.where(converged[:, None, None], R, R.detach())
@@ -362,7 +368,9 @@ def weighted_pnp(
     if backend == "theseus":
         from .theseus_backend import solve_theseus
 
-        R, t, solver_converged = solve_theseus(prep.problem, prep.R_init, prep.t_init, prep.valid, backward, max_iters, tol)
+        R, t, solver_converged = solve_theseus(
+            prep.problem, prep.R_init, prep.t_init, prep.valid, backward, max_iters, tol
+        )
         return _finalise(prep, R, t, solver_converged, implicit=False, tol=tol)
     R, t, solver_converged = _solve_native(prep, backward, max_iters, tol)
     return _finalise(prep, R, t, solver_converged, implicit=backward == "implicit", tol=tol)
@@ -390,7 +398,9 @@ class WeightedPnP(nn.Module):
         tol: scale-free step tolerance (``None``: per-dtype default).
     """
 
-    def __init__(self, backend: str = "native", max_iters: int = 50, tol: float | None = None, backward: str = "implicit"):
+    def __init__(
+        self, backend: str = "native", max_iters: int = 50, tol: float | None = None, backward: str = "implicit"
+    ):
         super().__init__()
         _check_options(backend, backward, max_iters, tol)
         self.backend, self.backward, self.max_iters, self.tol = backend, backward, max_iters, tol
@@ -405,9 +415,8 @@ class WeightedPnP(nn.Module):
         t0: torch.Tensor | None = None,
     ) -> PnPResult:
         """See :func:`weighted_pnp`."""
-        return weighted_pnp(
-            x3d, x2d, weight, K, R0, t0, backend=self.backend, backward=self.backward, max_iters=self.max_iters, tol=self.tol
-        )
+        options = {"backend": self.backend, "backward": self.backward, "max_iters": self.max_iters, "tol": self.tol}
+        return weighted_pnp(x3d, x2d, weight, K, R0, t0, **options)
 
     def extra_repr(self) -> str:
         return f"backend={self.backend!r}, backward={self.backward!r}, max_iters={self.max_iters}, tol={self.tol}"

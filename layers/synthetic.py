@@ -54,4 +54,4 @@ def random_pnp_problems(
     K = np.broadcast_to(LINEMOD_K, (batch, 3, 3))
     x = project_points(X, K, R, t) + noise_px * rng.standard_normal((batch, keypoints * candidates, 2))
     w = rng.uniform(0.5, 1.5, (batch, keypoints * candidates))
-    return PnPProblems(*(torch.as_tensor(np.ascontiguousarray(a), dtype=dtype) for a in (X, x, w, K, R, t)))
+    return PnPProblems(*(torch.tensor(np.array(a), dtype=dtype) for a in (X, x, w, K, R, t)))

@@ -56,8 +56,9 @@ def _layer(points: int, dtype: torch.dtype, max_iters: int, tol: float) -> Any:
         th.Variable(torch.zeros(1, points, 2, dtype=dtype), name="weights"),
         th.Variable(torch.zeros(1, 3, 3, dtype=dtype), name="K"),
     ]
+    unit = th.ScaleCostWeight(torch.ones(1, 1, dtype=dtype))
     cost = th.AutoDiffCostFunction(
-        [pose], _reprojection_error, 2 * points, aux_vars=aux, cost_weight=th.ScaleCostWeight(torch.ones(1, 1, dtype=dtype)), name="reprojection"
+        [pose], _reprojection_error, 2 * points, aux_vars=aux, cost_weight=unit, name="reprojection"
     )
     objective = th.Objective(dtype=dtype)
     objective.add(cost)

@@ -10,6 +10,8 @@ noise, float64 (as OpenCV). Groups ``pnp-B<batch>`` put the methods side by side
 - ``theseus-fwd`` / ``theseus-fwd+bwd``: ``backend="theseus"`` (implicit backward), skipped
   without theseus; one round at B = 1024 (tens of seconds each).
 
+The comparison is per CPU core: torch runs with one thread during these benchmarks (restored
+afterwards), as the OpenCV loop uses one core; set ``SEGPOSE_BENCH_THREADS`` to change it.
 Run with ``make bench`` or
 ``python -m pytest tests/benchmarks/test_bench_pnp.py --benchmark-enable --benchmark-only``.
 """
@@ -17,6 +19,7 @@ Run with ``make bench`` or
 from __future__ import annotations
 
 import importlib.util
+import os
 
 import cv2
 import numpy as np
@@ -37,6 +40,15 @@ METHODS = (
     "theseus-fwd+bwd",
 )
 HAS_THESEUS = importlib.util.find_spec("theseus") is not None
+
+
+@pytest.fixture(autouse=True)
+def torch_threads():
+    """Run each benchmark with ``SEGPOSE_BENCH_THREADS`` (default 1) torch threads."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(os.environ.get("SEGPOSE_BENCH_THREADS", "1")))
+    yield
+    torch.set_num_threads(before)
 
 
 def _layer_call(P, dtype: torch.dtype, backward: bool, backend: str):

@@ -97,14 +97,16 @@ def test_non_finite_initial_pose_falls_back_to_the_identity(rng):
     inputs = [v.clone().requires_grad_() for v in (P.x3d, P.x2d, P.weight, P.K)]
     result = weighted_pnp(*inputs, R0, P.t)
     assert result.converged[1]
-    _assert_degenerate_result(result, inputs, torch.tensor([True, False]), IDENTITY.expand(2, 3, 3), UNIT_Z.expand(2, 3))
+    degenerate = torch.tensor([True, False])
+    _assert_degenerate_result(result, inputs, degenerate, IDENTITY.expand(2, 3, 3), UNIT_Z.expand(2, 3))
 
 
 def test_too_few_correspondences_in_the_whole_batch(rng):
     P = random_pnp_problems(rng, 3, keypoints=3, noise_px=1.0)
     inputs = [v.clone().requires_grad_() for v in (P.x3d, P.x2d, P.weight, P.K)]
     result = weighted_pnp(*inputs)
-    _assert_degenerate_result(result, inputs, torch.ones(3, dtype=torch.bool), IDENTITY.expand(3, 3, 3), UNIT_Z.expand(3, 3))
+    degenerate = torch.ones(3, dtype=torch.bool)
+    _assert_degenerate_result(result, inputs, degenerate, IDENTITY.expand(3, 3, 3), UNIT_Z.expand(3, 3))
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
@@ -119,7 +121,8 @@ def test_random_degenerate_batch_of_ten_thousand_problems(rng, dtype):
     result = weighted_pnp(*inputs)
     healthy = kind == len(KINDS)
     assert result.converged[healthy].float().mean() > 0.99
-    _assert_degenerate_result(result, inputs, ~healthy, IDENTITY.to(dtype).expand(B, 3, 3), UNIT_Z.to(dtype).expand(B, 3))
+    R_fallback, t_fallback = IDENTITY.to(dtype).expand(B, 3, 3), UNIT_Z.to(dtype).expand(B, 3)
+    _assert_degenerate_result(result, inputs, ~healthy, R_fallback, t_fallback)
 
 
 def test_empty_batch(rng):

@@ -123,10 +123,10 @@ def _opencv_pose(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, guess=None) ->
 
 
 def _opencv_costs(P, guess_R=None, guess_t=None) -> torch.Tensor:
-    poses = [
-        _opencv_pose(P.x3d[b].numpy(), P.x2d[b].numpy(), P.K[b].numpy(), None if guess_R is None else (guess_R[b].numpy(), guess_t[b].numpy()))
-        for b in range(P.x3d.shape[0])
-    ]
+    poses = []
+    for b in range(P.x3d.shape[0]):
+        guess = None if guess_R is None else (guess_R[b].numpy(), guess_t[b].numpy())
+        poses.append(_opencv_pose(P.x3d[b].numpy(), P.x2d[b].numpy(), P.K[b].numpy(), guess))
     R = torch.from_numpy(np.stack([p[0] for p in poses]))
     t = torch.from_numpy(np.stack([p[1] for p in poses]))
     ones = torch.ones_like(P.x2d)
@@ -161,7 +161,13 @@ def test_module_and_function_agree_and_options_are_checked(rng):
     a = layer(P.x3d, P.x2d, P.weight, P.K)
     b = weighted_pnp(P.x3d, P.x2d, P.weight, P.K, max_iters=30, tol=1e-9)
     torch.testing.assert_close(a.R, b.R)
-    for kwargs, name in [({"backend": "ceres"}, "backend"), ({"backward": "adjoint"}, "backward"), ({"max_iters": 0}, "max_iters"), ({"tol": -1.0}, "tol")]:
+    bad_options = [
+        ({"backend": "ceres"}, "backend"),
+        ({"backward": "adjoint"}, "backward"),
+        ({"max_iters": 0}, "max_iters"),
+        ({"tol": -1.0}, "tol"),
+    ]
+    for kwargs, name in bad_options:
         with pytest.raises(ValueError, match=name):
             WeightedPnP(**kwargs)
         with pytest.raises(ValueError, match=name):

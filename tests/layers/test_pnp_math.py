@@ -29,7 +29,8 @@ def _general_problem(B: int = 3, M: int = 7):
 def _half_cost_at(xi: torch.Tensor, b: int, x3d, x2d, w, K, R, t) -> torch.Tensor:
     """``f / 2`` of problem ``b`` at the left-perturbed pose ``Exp(omega) R, Exp(omega) t + v``."""
     dR = axis_angle_to_rotation_matrix(xi[:3])
-    return 0.5 * weighted_cost(x3d[b : b + 1], x2d[b : b + 1], w[b : b + 1], K[b : b + 1], (dR @ R[b])[None], (dR @ t[b] + xi[3:])[None])[0]
+    pose = (dR @ R[b])[None], (dR @ t[b] + xi[3:])[None]
+    return 0.5 * weighted_cost(x3d[b : b + 1], x2d[b : b + 1], w[b : b + 1], K[b : b + 1], *pose)[0]
 
 
 def test_gradient_and_exact_hessian_match_autodiff():
