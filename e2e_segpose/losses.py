@@ -43,6 +43,7 @@ __all__ = [
     "keypoint_residuals",
     "position_loss",
     "confidence_loss",
+    "pose_loss",
 ]
 
 DEFAULT_TAU = 2.0
@@ -295,3 +296,46 @@ def _check_regression(
         raise ValueError(f"kp_target must have shape {(b, s_h, s_w, n, 2)}, got {tuple(kp_target.shape)}")
     _check_class_weights(class_weights)
     _check_cls_target(cls_target, (b, s_h, s_w), class_weights.numel())
+
+
+# --------------------------------------------------------------------------------------------
+# end-to-end pose loss
+
+
+def pose_loss(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    points: torch.Tensor,
+    diameter: torch.Tensor,
+    symmetric: torch.Tensor,
+    cap: float = 1.0,
+) -> torch.Tensor:
+    """Per-instance pose loss: ADD (ADD-S for symmetric objects) in units of the diameter, capped.
+
+    ``ADD = mean_p ||(R p + t) - (R_gt p + t_gt)||`` and ``ADD-S = mean_p min_q ||(R p + t) -
+    (R_gt q + t_gt)||`` (Hinterstoisser et al. 2012), divided by the object diameter, so the
+    loss is the quantity the ADD-0.1d metric thresholds at 0.1. Losses above ``cap`` are
+    clamped (no gradient), so a badly initialised instance cannot dominate a batch.
+
+    Args:
+        R, R_gt: ``(I, 3, 3)`` estimated and ground-truth rotations.
+        t, t_gt: ``(I, 3)`` translations, metres.
+        points: ``(I, P, 3)`` model points of each instance's object, metres.
+        diameter: ``(I,)`` object diameters, metres.
+        symmetric: ``(I,)`` bool, use ADD-S.
+        cap: largest loss value, in diameters.
+
+    Returns:
+        ``(I,)`` losses.
+    """
+    if R.shape[-2:] != (3, 3) or R.shape != R_gt.shape or t.shape != t_gt.shape or t.shape != R.shape[:-1]:
+        raise ValueError(f"R, R_gt must be (I, 3, 3) and t, t_gt (I, 3); got {tuple(R.shape)}, {tuple(R_gt.shape)}, {tuple(t.shape)}, {tuple(t_gt.shape)}")
+    if points.ndim != 3 or points.shape[0] != R.shape[0] or points.shape[2] != 3:
+        raise ValueError(f"points must be (I, P, 3) with I = {R.shape[0]}, got {tuple(points.shape)}")
+    estimated = points @ R.transpose(-1, -2) + t[:, None, :]
+    truth = points @ R_gt.transpose(-1, -2) + t_gt[:, None, :]
+    add = (estimated - truth).norm(dim=-1).mean(-1)
+    adds = torch.cdist(estimated, truth).min(dim=-1).values.mean(-1)
+    return (torch.where(symmetric, adds, add) / diameter).clamp(max=cap)

@@ -63,8 +63,19 @@ class Predictor:
         """``(K, N, 3)`` keypoints of the classes, metres."""
         return np.asarray([o["keypoints"] for o in self.objects], dtype=np.float64)
 
-    def predict(self, image: np.ndarray, strategy: str = "B-10", figure: str | Path | None = None, title: str = "") -> list[dict[str, Any]]:
-        """Poses in ``image (H, W, 3)`` uint8 RGB, as JSON-ready dicts; optionally the Fig. 3 row PNG."""
+    def predict(
+        self,
+        image: np.ndarray,
+        strategy: str = "B-10",
+        figure: str | Path | None = None,
+        title: str = "",
+        ground_truth: Sequence[tuple[int, np.ndarray, np.ndarray]] = (),
+    ) -> list[dict[str, Any]]:
+        """Poses in ``image (H, W, 3)`` uint8 RGB, as JSON-ready dicts.
+
+        With ``figure``, also writes the Fig. 3 row PNG there, outlining the optional
+        ``ground_truth`` ``(obj_id, R, t)`` poses in green beside the estimates in red.
+        """
         import cv2
 
         h, w = image.shape[:2]
@@ -81,7 +92,7 @@ class Predictor:
                 selections = correspondences(output, self.keypoints_3d, self.input_size, strategy, obj_ids=ids)[0]
             labels = output.seg_logits[0].argmax(0).cpu().numpy()
             outlines = {i: bbox_corners(np.asarray(o["keypoints"])) for i, o in zip(ids, self.objects)}
-            figure_row(small, labels, len(ids) + 1, selections, estimates, outlines, K_small, figure, title=title)
+            figure_row(small, labels, len(ids) + 1, selections, estimates, outlines, K_small, figure, ground_truth=ground_truth, title=title)
         names = {int(o["obj_id"]): o["name"] for o in self.objects}
         return [
             {"obj_id": e.obj_id, "name": names[e.obj_id], "R": e.R.tolist(), "t": e.t.tolist(), "score": e.score, "correspondences": e.num_correspondences, "inliers": int(len(e.inliers))}

@@ -26,13 +26,21 @@ from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
-__all__ = ["train_baseline", "step_decay", "epoch_loader", "training_class_weights"]
+__all__ = ["train_baseline", "step_decay", "make_optimizer", "epoch_loader", "training_class_weights"]
 
 
 def step_decay(optim: OptimConfig) -> Callable[[int], float]:
     """The paper's schedule: ``lr * lr_factor ** (number of milestones passed)``."""
     milestones = optim.milestone_epochs()
     return lambda epoch: optim.lr * optim.lr_factor ** sum(epoch >= m for m in milestones)
+
+
+def make_optimizer(parameters, optim: OptimConfig) -> torch.optim.Optimizer:
+    """The recipe's optimiser: SGD with momentum and weight decay (the paper), or Adam."""
+    params = list(parameters)
+    if optim.optimizer == "adam":
+        return torch.optim.Adam(params, lr=optim.lr, betas=(optim.momentum, 0.999), weight_decay=optim.weight_decay)
+    return torch.optim.SGD(params, lr=optim.lr, momentum=optim.momentum, weight_decay=optim.weight_decay)
 
 
 def training_class_weights(dataset: TrainingSet, cache: Path) -> torch.Tensor:
@@ -100,12 +108,12 @@ def train_baseline(
     dev = select_device(device)
     model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone).to(dev)
     criterion = SegPoseLoss(class_weights.to(dev), beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau, focal_gamma=recipe.loss.focal_gamma)
-    optimizer = torch.optim.SGD(model.parameters(), lr=recipe.optim.lr, momentum=recipe.optim.momentum, weight_decay=recipe.optim.weight_decay)
+    optimizer = make_optimizer(model.parameters(), recipe.optim)
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
         terms = criterion(model(batch.images), batch.cls, batch.kp2d)
-        return {"loss": terms.total, "seg": terms.seg, "pos": terms.pos, "conf": terms.conf}
+        return {"loss": terms.total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf}
 
     run = TrainingRun(
         model=model,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -31,6 +31,10 @@ class TrainingBatch:
         kp2d: ``(B, S_h, S_w, N, 2)`` float32 target keypoints in regression units.
         K: ``(B, 3, 3)`` float64 cameras at the input resolution.
         indices: ``(B,)`` int64 dataset indices.
+        inst_class: ``(B, I)`` int64 network class of each annotated instance (index as in
+            ``instance``); 0 for objects the network does not know and for padding.
+        inst_R: ``(B, I, 3, 3)`` float64 ground-truth rotations (identity for padding).
+        inst_t: ``(B, I, 3)`` float64 ground-truth translations, metres.
     """
 
     images: torch.Tensor
@@ -39,9 +43,12 @@ class TrainingBatch:
     kp2d: torch.Tensor
     K: torch.Tensor
     indices: torch.Tensor
+    inst_class: torch.Tensor
+    inst_R: torch.Tensor
+    inst_t: torch.Tensor
 
     def to(self, device: torch.device | str) -> "TrainingBatch":
-        return TrainingBatch(*(getattr(self, f).to(device) for f in ("images", "cls", "instance", "kp2d", "K", "indices")))
+        return TrainingBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
 
 class TrainingSet(torch.utils.data.Dataset):
@@ -77,6 +84,7 @@ class TrainingSet(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         sample = self.prepare(index)
         targets = make_grid_targets(sample, self.objects)
+        classes = {o.obj_id: k + 1 for k, o in enumerate(self.objects)}
         return {
             "images": image_to_tensor(sample.image),
             "cls": torch.from_numpy(targets.cls),
@@ -84,9 +92,26 @@ class TrainingSet(torch.utils.data.Dataset):
             "kp2d": torch.from_numpy(targets.kp2d),
             "K": torch.from_numpy(np.asarray(sample.K, dtype=np.float64)),
             "indices": torch.tensor(index),
+            "inst_class": torch.tensor([classes.get(inst.obj_id, 0) for inst in sample.instances], dtype=torch.int64),
+            "inst_R": torch.from_numpy(np.array([inst.R for inst in sample.instances], dtype=np.float64).reshape(-1, 3, 3)),
+            "inst_t": torch.from_numpy(np.array([inst.t for inst in sample.instances], dtype=np.float64).reshape(-1, 3)),
         }
 
 
+_PADDED = ("inst_class", "inst_R", "inst_t")
+"""Per-instance fields, padded to the batch's largest instance count: zeros, identity rotations."""
+
+
+def _pad(values: list[torch.Tensor], key: str) -> torch.Tensor:
+    size = max(v.shape[0] for v in values)
+    padded = []
+    for v in values:
+        missing = size - v.shape[0]
+        fill = torch.eye(3, dtype=v.dtype).repeat(missing, 1, 1) if key == "inst_R" else v.new_zeros((missing, *v.shape[1:]))
+        padded.append(torch.cat([v, fill]))
+    return torch.stack(padded)
+
+
 def collate(items: list[dict[str, torch.Tensor]]) -> TrainingBatch:
-    """Stack items of :class:`TrainingSet` into a :class:`TrainingBatch`."""
-    return TrainingBatch(**{key: torch.stack([item[key] for item in items]) for key in items[0]})
+    """Stack items of :class:`TrainingSet` into a :class:`TrainingBatch` (instances padded)."""
+    return TrainingBatch(**{key: _pad([it[key] for it in items], key) if key in _PADDED else torch.stack([it[key] for it in items]) for key in items[0]})

@@ -1,8 +1,8 @@
 """The epoch loop shared by every training mode: progress, logging, atomic checkpoints, resume.
 
 A training mode supplies the model, its optimiser and learning-rate schedule, a loader per epoch and a
-``step(batch) -> dict of scalar tensors`` (key ``"loss"`` is minimised; every other key is
-logged). After each epoch the loop writes, in ``out_dir``:
+``step(batch) -> dict of scalar tensors`` (key ``"loss"`` is minimised; every key is logged
+as its mean over the epoch's batches, and those starting with ``loss`` are plotted). After each epoch the loop writes, in ``out_dir``:
 
 - ``checkpoint.pt``: weights, recipe and objects (``e2e_segpose.model.save_checkpoint``) plus
   the optimiser state, epoch and history, written atomically;
@@ -129,7 +129,7 @@ def fit(
         if batches == 0:
             raise ValueError("the training set gave no batch: is it empty?")
         row = {"epoch": epoch + 1, "lr": lr, "seconds": round(time.perf_counter() - tic, 3)}
-        row.update({key if key.startswith("loss") else f"loss_{key}": value / batches for key, value in sums.items()})
+        row.update({key: value / batches for key, value in sums.items()})
         history.append(row)
         extra = dict(run.extra, epoch=epoch, optimizer=run.optimizer.state_dict(), history=history)
         save_checkpoint(run.checkpoint_path, run.model, recipe=run.recipe, objects=run.objects, extra=extra)

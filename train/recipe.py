@@ -7,7 +7,7 @@ Hu et al. 2019 and ``DESIGN.md``):
 [model]    backbone = "darknet53", num_keypoints = 8
 [data]     input_width = 608, input_height = 608, split = "train", image_width = 640, image_height = 480,
            symmetric_ids = [10, 11]   (optional: overrides the symmetries of models_info.json)
-[optim]    epochs = 300, batch_size = 8, lr = 1e-3, momentum = 0.9, weight_decay = 5e-4,
+[optim]    epochs = 300, batch_size = 8, optimizer = "sgd", lr = 1e-3, momentum = 0.9, weight_decay = 5e-4,
            lr_milestones = [0.5, 0.75, 0.9], lr_factor = 0.1, grad_clip = 0.0, num_workers = 0
 [loss]     beta = 1.0, gamma = 1.0, tau = 2.0, focal_gamma = 2.0   (the paper gives no values; ours)
 [augment]  probabilities and ranges passed to ``e2e_segpose.data.augment.Augmenter``
@@ -29,6 +29,8 @@ from typing import Any
 __all__ = ["Recipe", "ModelConfig", "DataConfig", "OptimConfig", "LossConfig", "load_recipe", "recipe_path"]
 
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
+OPTIMIZERS = ("sgd", "adam")
+"""``sgd`` (the paper's: momentum and weight decay) or ``adam`` (momentum = beta1; CPU demos)."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class DataConfig:
 class OptimConfig:
     epochs: int = 300
     batch_size: int = 8
+    optimizer: str = "sgd"
     lr: float = 1e-3
     momentum: float = 0.9
     weight_decay: float = 5e-4
@@ -73,6 +76,8 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if self.epochs <= 0 or self.batch_size <= 0:
             raise ValueError(f"recipe [optim] epochs and batch_size must be positive, got {self.epochs}, {self.batch_size}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"recipe [optim] optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if any(not 0.0 < m <= 1.0 for m in self.lr_milestones):
             raise ValueError(f"recipe [optim] lr_milestones must be fractions in (0, 1], got {self.lr_milestones}")
         object.__setattr__(self, "lr_milestones", tuple(float(m) for m in self.lr_milestones))

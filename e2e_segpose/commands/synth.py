@@ -28,11 +28,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--width", type=int, default=640, help="image width (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height (default 480)")
     p.add_argument(
-        "--camera", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,
+        "--camera",
+        type=float,
+        nargs=4,
+        metavar=("FX", "FY", "CX", "CY"),
+        default=None,
         help="intrinsics in pixels (default: Occluded-LINEMOD's, scaled to --width x --height)",
     )
-    p.add_argument("--min-objects", type=int, default=3)
-    p.add_argument("--max-objects", type=int, default=8)
+    p.add_argument("--min-objects", type=int, default=3, help="fewest objects per image (default 3)")
+    p.add_argument("--max-objects", type=int, default=8, help="most objects per image (default 8)")
     p.add_argument("--allow-repeats", action="store_true", help="allow several instances of one object per image")
     p.add_argument("--image-format", choices=("jpg", "png"), default="jpg", help="rgb image format (default jpg)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

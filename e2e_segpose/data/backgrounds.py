@@ -90,7 +90,9 @@ class ProceduralBackgrounds:
             x2, y2 = cx + int(rng.integers(-size, size + 1)), cy + int(rng.integers(-size, size + 1))
             cv2.rectangle(image, (cx, cy), (x2, y2), colour, thickness, cv2.LINE_AA)
         elif kind == 2:
-            pts = (np.array([cx, cy]) + rng.integers(-size, size + 1, size=(int(rng.integers(3, 7)), 2))).astype(np.int32)
+            pts = (np.array([cx, cy]) + rng.integers(-size, size + 1, size=(int(rng.integers(3, 7)), 2))).astype(
+                np.int32
+            )
             if thickness < 0:
                 cv2.fillPoly(image, [pts], colour, cv2.LINE_AA)
             else:
@@ -113,7 +115,9 @@ class ImageBackgrounds:
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise FileNotFoundError(f"backgrounds folder not found: {self.folder}")
-        self.paths = sorted(p for p in self.folder.rglob("*") if p.suffix.lower() in BACKGROUND_EXTENSIONS and p.is_file())
+        self.paths = sorted(
+            p for p in self.folder.rglob("*") if p.suffix.lower() in BACKGROUND_EXTENSIONS and p.is_file()
+        )
         if not self.paths:
             raise ValueError(f"no images ({', '.join(BACKGROUND_EXTENSIONS)}) in backgrounds folder {self.folder}")
 

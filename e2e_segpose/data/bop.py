@@ -153,7 +153,7 @@ def _open_image(path: Path) -> Image.Image:
     if not path.is_file():
         raise FileNotFoundError(f"image not found: {path}")
     try:
-        im = Image.open(path)
+        im = Image.open(io.BytesIO(path.read_bytes()))
         im.load()  # decode now: truncated or corrupt files fail here
     except Exception as exc:
         raise ValueError(f"cannot decode image {path}: {exc}") from exc
@@ -417,7 +417,10 @@ class SceneWriter:
         """Record one image: camera ``K (3, 3)`` and per-instance entries (same order)."""
         if len(gt) != len(gt_info):
             raise ValueError(f"image {im_id}: {len(gt)} gt entries but {len(gt_info)} gt_info entries")
-        self.camera[im_id] = {"cam_K": [float(v) for v in np.asarray(K, dtype=np.float64).reshape(9)], "depth_scale": 1.0}
+        self.camera[im_id] = {
+            "cam_K": [float(v) for v in np.asarray(K, dtype=np.float64).reshape(9)],
+            "depth_scale": 1.0,
+        }
         self.gt[im_id] = gt
         self.gt_info[im_id] = gt_info
 
@@ -458,7 +461,9 @@ def check_sample(sample: Sample, name: str = "sample") -> None:
     """Raise ValueError (naming the field) unless ``sample`` is well-formed for writing."""
     image = sample.image
     if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"{name}.image must be uint8 (H, W, 3), got {getattr(image, 'dtype', None)} {getattr(image, 'shape', None)}")
+        raise ValueError(
+            f"{name}.image must be uint8 (H, W, 3), got {getattr(image, 'dtype', None)} {getattr(image, 'shape', None)}"
+        )
     check_intrinsics(sample.K, f"{name}.K")
     hw = image.shape[:2]
     for k, inst in enumerate(sample.instances):
@@ -625,6 +630,7 @@ class BopDataset(Sequence[Sample]):
         models_subdir: folder of the models :attr:`objects` reads (``ycbv`` also has
             ``models_eval`` and ``models_fine``).
         symmetric_ids: override of the symmetric object ids (see :func:`read_models`).
+        names: optional ``obj_id -> name`` for :attr:`objects`.
         min_visib_fract: drop instances whose ``visib_fract`` is below this.
         targets: optional BOP targets file (e.g. ``ROOT/test_targets_bop19.json``): only the
             images it lists are kept.
@@ -640,6 +646,7 @@ class BopDataset(Sequence[Sample]):
         *,
         models_subdir: str = "models",
         symmetric_ids: set[int] | None = None,
+        names: dict[int, str] | None = None,
         min_visib_fract: float = 0.0,
         targets: str | Path | None = None,
     ) -> None:
@@ -649,6 +656,7 @@ class BopDataset(Sequence[Sample]):
         self.obj_ids = None if obj_ids is None else frozenset(int(i) for i in obj_ids)
         self.models_subdir = models_subdir
         self.symmetric_ids = symmetric_ids
+        self.names = names
         self.min_visib_fract = float(min_visib_fract)
         scenes = scene_dirs(self.split_dir)
         if not scenes:
@@ -662,7 +670,7 @@ class BopDataset(Sequence[Sample]):
     @cached_property
     def objects(self) -> list[ObjectModel]:
         """The object models of ``root/models_subdir`` (all of them, in id order)."""
-        return read_models(self.root / self.models_subdir, self.symmetric_ids)
+        return read_models(self.root / self.models_subdir, self.symmetric_ids, names=self.names)
 
     @property
     def image_ids(self) -> list[tuple[int, int]]:
@@ -687,7 +695,9 @@ class BopDataset(Sequence[Sample]):
                 obj_id=gt.obj_id,
                 R=gt.R.copy(),
                 t=gt.t.copy(),
-                mask_visib=read_mask(rec.scene_dir / "mask_visib" / f"{rec.im_id:06d}_{gt.index:06d}.png", image.shape[:2]),
+                mask_visib=read_mask(
+                    rec.scene_dir / "mask_visib" / f"{rec.im_id:06d}_{gt.index:06d}.png", image.shape[:2]
+                ),
                 visib_fract=gt.visib_fract,
             )
             for gt in rec.gts

@@ -33,10 +33,11 @@ GL contexts are pooled per size for the process's lifetime (see :func:`_offscree
 
 from __future__ import annotations
 
+import atexit
 import ctypes.util
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import trimesh
@@ -170,7 +171,9 @@ class Silhouette:
 def _check_poses(objects_and_poses: Sequence[ObjectPose]) -> list[tuple[ObjectModel, np.ndarray]]:
     """Validate ``(model, R, t)`` items; return ``(model, T (4, 4))`` pairs."""
     if len(objects_and_poses) > _MAX_INSTANCES:
-        raise ValueError(f"objects_and_poses: at most {_MAX_INSTANCES} objects per render, got {len(objects_and_poses)}")
+        raise ValueError(
+            f"objects_and_poses: at most {_MAX_INSTANCES} objects per render, got {len(objects_and_poses)}"
+        )
     out = []
     for i, item in enumerate(objects_and_poses):
         if len(item) != 3 or not isinstance(item[0], ObjectModel):
@@ -247,6 +250,23 @@ def _offscreen(width: int, height: int) -> pyrender.OffscreenRenderer:
     return _CONTEXTS[key]
 
 
+@atexit.register
+def _release_contexts() -> None:
+    """Free the pooled contexts while the interpreter is whole.
+
+    Otherwise pyrender's finalisers run during interpreter teardown, when PyOpenGL can no longer
+    import what it needs and prints errors. Deleting one context terminates the shared EGL
+    display, so the later deletes may fail: the process is ending, its contexts go with it.
+    """
+    for renderer in _CONTEXTS.values():
+        try:
+            renderer.delete()
+        except Exception:
+            pass
+        renderer.delete = lambda: None  # type: ignore[method-assign]  # its finaliser calls delete() again
+    _CONTEXTS.clear()
+
+
 class _Stage:
     """A scene rendered by the pooled GL context of one size, with a per-object mesh cache.
 
@@ -280,7 +300,9 @@ class _Stage:
         used = set(models)
         for model in used:  # most recently used last; add the new ones
             node = self._resident.pop(model, None)
-            self._resident[model] = node if node is not None else self.scene.add(_to_pyrender(model.mesh, self._double_sided))
+            self._resident[model] = (
+                node if node is not None else self.scene.add(_to_pyrender(model.mesh, self._double_sided))
+            )
         while len(self._resident) > max(_MAX_CACHED_MESHES, len(used)):
             self.scene.remove_node(self._resident.pop(next(iter(self._resident))))
         for model, node in self._resident.items():
@@ -356,6 +378,10 @@ class _Footprint:
     zmax: float
 
 
+def _boxes_overlap(a: _Footprint, b: _Footprint) -> bool:
+    return b.x0 < a.x0 + a.w and a.x0 < b.x0 + b.w and b.y0 < a.y0 + a.h and a.y0 < b.y0 + b.h
+
+
 @dataclass(frozen=True)
 class _Tile:
     """A rectangle ``[x0, x0 + w) x [y0, y0 + h)`` of one object's image-plane silhouette box."""
@@ -422,7 +448,9 @@ class Renderer:
         self._atlas: dict[tuple[int, int], _Stage] = {}
         self._hulls: dict[ObjectModel, np.ndarray] = {}
 
-    def render(self, objects_and_poses: Sequence[ObjectPose], K: np.ndarray, lighting: Lighting | None = None) -> Rendering:
+    def render(
+        self, objects_and_poses: Sequence[ObjectPose], K: np.ndarray, lighting: Lighting | None = None
+    ) -> Rendering:
         """Render objects ``[(model, R (3, 3), t (3,)), ...]`` seen by camera ``K (3, 3)``.
 
         Returns:
@@ -441,7 +469,8 @@ class Renderer:
         finally:
             stage.release(nodes)
         alpha = rgba[..., 3].astype(np.float32) * np.float32(1.0 / 255.0)
-        return Rendering(rgb=np.ascontiguousarray(rgba[..., :3]), alpha=alpha, depth=depth, labels=labels)
+        rgb = np.ascontiguousarray(rgba[..., :3])
+        return Rendering(rgb=rgb, alpha=alpha, depth=np.ascontiguousarray(depth), labels=labels)
 
     def silhouettes(
         self, objects_and_poses: Sequence[ObjectPose], K: np.ndarray, labels: np.ndarray | None = None
@@ -478,7 +507,9 @@ class Renderer:
             page_labels = self._render_page(page, items, K)
             for k, (tile, ax, ay) in enumerate(page):
                 fp = prints[tile.index]
-                dst = masks[tile.index][tile.y0 - fp.y0 : tile.y0 - fp.y0 + tile.h, tile.x0 - fp.x0 : tile.x0 - fp.x0 + tile.w]
+                dst = masks[tile.index][
+                    tile.y0 - fp.y0 : tile.y0 - fp.y0 + tile.h, tile.x0 - fp.x0 : tile.x0 - fp.x0 + tile.w
+                ]
                 dst |= page_labels[ay : ay + tile.h, ax : ax + tile.w] == k
         return [Silhouette(x0=fp.x0, y0=fp.y0, mask=m) for fp, m in zip(prints, masks)]
 
@@ -492,10 +523,7 @@ class Renderer:
         a = prints[i]
         if a.x0 < 0 or a.y0 < 0 or a.x0 + a.w > self.width or a.y0 + a.h > self.height:
             return False
-        nearer = [
-            j for j, b in enumerate(prints)
-            if j != i and b.zmin < a.zmax and b.x0 < a.x0 + a.w and a.x0 < b.x0 + b.w and b.y0 < a.y0 + a.h and a.y0 < b.y0 + b.h
-        ]  # fmt: skip
+        nearer = [j for j, b in enumerate(prints) if j != i and b.zmin < a.zmax and _boxes_overlap(a, b)]
         return not nearer or not np.isin(labels[a.y0 : a.y0 + a.h, a.x0 : a.x0 + a.w], nearer).any()
 
     def _pages(self, tiles: list[_Tile]) -> list[list[tuple[_Tile, int, int]]]:
@@ -537,7 +565,12 @@ class Renderer:
         lo = np.floor(uv.min(axis=0)).astype(int) - 1
         hi = np.ceil(uv.max(axis=0)).astype(int) + 1
         return _Footprint(
-            int(lo[0]), int(lo[1]), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1), float(cam[:, 2].min()), float(cam[:, 2].max())
+            int(lo[0]),
+            int(lo[1]),
+            int(hi[0] - lo[0] + 1),
+            int(hi[1] - lo[1] + 1),
+            float(cam[:, 2].min()),
+            float(cam[:, 2].max()),
         )
 
     def _hull(self, model: ObjectModel) -> np.ndarray:
@@ -549,7 +582,9 @@ class Renderer:
                 self._hulls[model] = np.asarray(model.mesh.vertices, dtype=np.float64)
         return self._hulls[model]
 
-    def _render_page(self, page: list[tuple[_Tile, int, int]], items: list[tuple[ObjectModel, np.ndarray]], K: np.ndarray) -> np.ndarray:
+    def _render_page(
+        self, page: list[tuple[_Tile, int, int]], items: list[tuple[ObjectModel, np.ndarray]], K: np.ndarray
+    ) -> np.ndarray:
         """One atlas segmentation pass on the smallest page holding ``page``; labels index ``page``."""
         size = self._page_size(page)
         if size not in self._atlas:
@@ -584,7 +619,7 @@ class Renderer:
             stage.clear()
         self._hulls.clear()
 
-    def __enter__(self) -> "Renderer":
+    def __enter__(self) -> Renderer:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -214,7 +214,7 @@ class SynthSettings:
     seed: int = 0
     width: int = 640
     height: int = 480
-    K: tuple[float, ...] = tuple(DEFAULT_K.reshape(9))
+    K: tuple[float, ...] | None = None  # row-major; None: default_intrinsics(width, height)
     min_objects: int = 3
     max_objects: int = 8
     occlusion: str = "normal"
@@ -230,7 +230,8 @@ class SynthSettings:
             raise ValueError(f"split must be a plain folder name, got {self.split!r}")
         if self.width < 8 or self.height < 8:
             raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
-        check_intrinsics(np.reshape(self.K, (3, 3)), "K")
+        K = default_intrinsics(self.width, self.height) if self.K is None else np.reshape(self.K, (3, 3))
+        object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(K, "K").reshape(9)))
         if not 1 <= self.min_objects <= self.max_objects:
             raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
         if self.occlusion not in OCCLUSION_PROFILES:
@@ -293,7 +294,9 @@ class ImageMaker:
     NumPy and file writes release the GIL); the images do not depend on it.
     """
 
-    def __init__(self, settings: SynthSettings, objects: Sequence[ObjectModel], backgrounds: BackgroundSource | None = None) -> None:
+    def __init__(
+        self, settings: SynthSettings, objects: Sequence[ObjectModel], backgrounds: BackgroundSource | None = None
+    ) -> None:
         if not objects:
             raise ValueError("objects must not be empty")
         self.settings = settings
@@ -350,8 +353,11 @@ class ImageMaker:
         gt = [gt_entry(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
         gt_info = [
             gt_info_entry(
-                inst.mask_visib, inst.visib_fract,
-                bbox_obj=full.bbox(), px_count_all=full.area, px_count_valid=full.count_in_image(w, h),
+                inst.mask_visib,
+                inst.visib_fract,
+                bbox_obj=full.bbox(),
+                px_count_all=full.area,
+                px_count_valid=full.count_in_image(w, h),
             )  # fmt: skip
             for inst, full in zip(sample.instances, made.silhouettes)
         ]
@@ -406,7 +412,11 @@ def _check_or_write_config(split_dir: Path, record: dict[str, Any]) -> None:
     if path.is_file():
         old = read_json(path)
         if old != record:
-            keys = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k)) if isinstance(old, dict) else ["*"]
+            keys = (
+                sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
+                if isinstance(old, dict)
+                else ["*"]
+            )
             raise ValueError(
                 f"{path}: this split was generated with other settings ({', '.join(keys)} differ); "
                 "use another --out or --split, or delete the split"
@@ -572,7 +582,7 @@ def generate_split(
         raise ValueError(f"objects have repeated ids: {[o.obj_id for o in objects]}")
     settings = SynthSettings(
         split=split, seed=int(seed), width=int(width), height=int(height),
-        K=tuple(float(v) for v in check_intrinsics(default_intrinsics(width, height) if K is None else K).reshape(9)),
+        K=None if K is None else tuple(np.asarray(K, dtype=np.float64).reshape(-1)),
         min_objects=int(min_objects), max_objects=int(max_objects), occlusion=occlusion,
         allow_repeats=bool(allow_repeats), image_format=image_format, images_per_scene=int(images_per_scene),
         backgrounds=None if backgrounds is None else str(Path(backgrounds).resolve()),
@@ -580,7 +590,9 @@ def generate_split(
     background_source(settings.backgrounds)  # fail now, in this process, on a bad folder
     out_root = Path(out_root)
     split_dir = out_root / split
-    _check_or_write_config(split_dir, {**asdict(settings), "K": list(settings.K), "objects": _objects_signature(objects)})
+    _check_or_write_config(
+        split_dir, {**asdict(settings), "K": list(settings.K), "objects": _objects_signature(objects)}
+    )
     _prepare_models(out_root / "models", objects, models_path)
 
     books: dict[int, _SceneBook] = {}

@@ -1,0 +1,87 @@
+"""``segpose compare``: baseline vs end-to-end fine-tuned, each with B-10 and wpnp fusion.
+
+From a baseline checkpoint (the demo's by default), fine-tune it with an end-to-end recipe
+(skipped when ``OUT/finetune`` already holds the finished run; an interrupted one resumes),
+evaluate both checkpoints on the held-out split with ``B-10`` and ``wpnp``, and write the table
+(REP-5px, ADD-0.1d, fusion ms per object) to ``--results`` (default ``docs/results.md``) with
+the command and the recipe that produced it; per-object tables go to ``OUT/eval_*``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("compare", help="baseline vs fine-tuned x B-10 vs wpnp table (docs/results.md)")
+    parser.add_argument("--baseline", default="demo_out/train/checkpoint.pt", help="baseline checkpoint (default: the demo's)")
+    parser.add_argument("--recipe", default="e2e_demo", help="fine-tuning recipe (default e2e_demo)")
+    parser.add_argument("--data", default="demo_out/data", help="BOP dataset root (default: the demo's)")
+    parser.add_argument("--train-split", default=None, help="split to fine-tune on (default: the recipe's)")
+    parser.add_argument("--split", default="test", help="held-out split to evaluate (default test)")
+    parser.add_argument("--out", default="demo_out/compare", help="folder for the fine-tuned run and the tables")
+    parser.add_argument("--results", default="docs/results.md", help="Markdown file for the table")
+    parser.add_argument("--strategies", default="B-10,wpnp", help="fusion strategies (default B-10,wpnp)")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+    from pathlib import Path
+
+    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.checks import SizeCheckedSamples
+    from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.pipeline import load_trained, select_device
+    from e2e_segpose.train.finetune import finetune, load_e2e_recipe
+    from e2e_segpose.train.loop import CHECKPOINT_NAME
+    from e2e_segpose.train.recipe import recipe_path
+
+    out = Path(args.out)
+    recipe, config = load_e2e_recipe(args.recipe)
+    if args.train_split is not None:
+        recipe = replace(recipe, data=replace(recipe.data, split=args.train_split))
+    if not Path(args.baseline).is_file():
+        raise FileNotFoundError(f"baseline checkpoint not found: {args.baseline} (run `make demo` first, or pass --baseline)")
+    finetuned = out / "finetune" / CHECKPOINT_NAME
+    finetune(args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device)
+
+    device = select_device(args.device)
+    dataset = BopDataset(args.data, args.split)
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    rows = []
+    for label, checkpoint in (("baseline", Path(args.baseline)), ("fine-tuned", finetuned)):
+        trained = load_trained(checkpoint, dataset.objects, device=str(device))
+        evaluation = evaluate(
+            trained.network,
+            SizeCheckedSamples(dataset, trained.image_size),
+            trained.objects,
+            input_size=trained.input_size,
+            strategies=strategies,
+            device=device,
+        )
+        summary = write_report(evaluation, out / f"eval_{label}")
+        rows += [dict(model=label, **row) for row in summary["strategies"]]
+    command = "segpose " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["compare"] else "segpose compare"
+    write_results(Path(args.results), rows, command, recipe_path(args.recipe), args)
+    print(Path(args.results).read_text())
+    return 0
+
+
+def write_results(path, rows: list[dict], command: str, recipe_file, args: argparse.Namespace) -> None:
+    """Write the comparison table, the command and the recipe text to ``path`` (Markdown)."""
+    columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "fusion ms/object", "instances"]
+    table = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
+    table += "".join("| " + " | ".join(str(row[c]) for c in columns) + " |\n" for row in rows)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        "# Baseline vs end-to-end fine-tuning\n\n"
+        f"Held-out split `{args.split}` of `{args.data}`; baseline checkpoint `{args.baseline}`, fine-tuned "
+        f"with `{recipe_file.name}` into `{args.out}/finetune`. REP-5px and ADD-0.1d in % (ADD-S for symmetric "
+        "objects), averaged over objects; fusion ms per estimated pose on this machine's CPU.\n\n"
+        + table
+        + f"\nProduced by:\n\n```bash\n{command}\n```\n\nwith the recipe `{recipe_file.name}`:\n\n```toml\n{recipe_file.read_text().strip()}\n```\n"
+    )

@@ -1,0 +1,98 @@
+"""``segpose demo --out DIR``: the whole paper-faithful pipeline on the embedded objects, on CPU.
+
+1. ``DIR/data``: a synthetic training split and a held-out, heavily occluded test split;
+2. ``DIR/train``: ``SegPoseNet(backbone="tiny")`` trained with the ``demo`` recipe;
+3. ``DIR/report``: per-object tables for every fusion strategy, timings, the loss plot and
+   Fig. 3 rows for a few test images, with a ``README.md`` that ties them together.
+
+Every stage resumes: finished images, epochs and reports are kept, so an interrupted demo
+continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+DEMO_STRATEGIES = "NF,HC,B-10,oracle,wpnp"
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("demo", help="synthesise, train, evaluate and report on the embedded objects")
+    parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    parser.add_argument("--recipe", default="demo", help="training recipe (default demo)")
+    parser.add_argument("--n-train", type=int, default=400, help="training images (default 400)")
+    parser.add_argument("--n-test", type=int, default=60, help="held-out test images (default 60)")
+    parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
+    parser.add_argument("--workers", type=int, default=2, help="processes for the synthesis (default 2)")
+    parser.add_argument("--figures", type=int, default=4, help="test images drawn as Fig. 3 rows (default 4)")
+    parser.add_argument("--strategies", default=DEMO_STRATEGIES, help=f"fusion strategies (default {DEMO_STRATEGIES})")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import shutil
+    from dataclasses import replace
+    from pathlib import Path
+
+    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.synth import generate_split
+    from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.pipeline import load_trained, select_device
+    from e2e_segpose.predict import Predictor
+    from e2e_segpose.train.baseline import train_baseline
+    from e2e_segpose.train.loop import CHECKPOINT_NAME
+    from e2e_segpose.train.recipe import load_recipe
+
+    out = Path(args.out)
+    recipe = load_recipe(args.recipe)
+    if args.epochs is not None:
+        recipe = replace(recipe, optim=replace(recipe.optim, epochs=args.epochs))
+    size = dict(width=recipe.data.image_width, height=recipe.data.image_height)
+    data = out / "data"
+    print(f"[1/3] synthetic data in {data}")
+    generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
+    generate_split(data, "test", n=args.n_test, seed=1, occlusion="heavy", workers=args.workers, **size)
+
+    print(f"[2/3] training {recipe.model.backbone} with recipe {recipe.name!r} in {out / 'train'}")
+    checkpoint = out / "train" / CHECKPOINT_NAME
+    train_baseline(recipe, data, out / "train", resume=checkpoint.exists(), device=args.device)
+
+    report = out / "report"
+    print(f"[3/3] evaluating on the held-out split into {report}")
+    device = select_device(args.device)
+    test = BopDataset(data, "test")
+    trained = load_trained(checkpoint, test.objects, device=str(device))
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    evaluation = evaluate(trained.network, test, trained.objects, input_size=trained.input_size, strategies=strategies, device=device)
+    summary = write_report(evaluation, report)
+    for name in ("loss.png", "history.csv"):
+        shutil.copyfile(out / "train" / name, report / name)
+    figures = report / "figures"
+    figures.mkdir(exist_ok=True)
+    predictor = Predictor.from_checkpoint(checkpoint, device=str(device))
+    for i in range(min(args.figures, len(test))):
+        sample = test[i]
+        truth = [(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
+        predictor.predict(sample.image, "B-10", figure=figures / f"test_{i:04d}_B10.png", title=f"test image {i} (B-10)", ground_truth=truth)
+    write_readme(report, summary, recipe.name, args)
+    print((report / "summary.md").read_text())
+    print(f"demo finished: report in {report}/README.md (tables, loss plot, figures)")
+    return 0
+
+
+def write_readme(report, summary: dict, recipe_name: str, args: argparse.Namespace) -> None:
+    """``report/README.md``: what each file holds, the summary table and the timings."""
+    timings = summary["timings"]
+    text = (
+        "# e2e-segpose demo report\n\n"
+        f"Tiny SegPoseNet trained with the `{recipe_name}` recipe on {args.n_train} synthetic images of the six "
+        f"embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and ADD-0.1d in % "
+        "(ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
+        + (report / "summary.md").read_text()
+        + f"\nNetwork: {timings['network_ms_per_image_mean']:.1f} ms per image (mean, this machine).\n\n"
+        "Files: `summary.csv|md` (one row per strategy), `table_<strategy>.csv|md` (per object, as the paper's "
+        "Tables 1 and 4), `timings.json`, `loss.png` and `history.csv` (training), `figures/` (the paper's Fig. 3 "
+        "rows: segmentation, all candidates, B-10 selection, pose; ground truth green, estimate red).\n"
+    )
+    (report / "README.md").write_text(text)

@@ -1,0 +1,88 @@
+"""End-to-end fine-tuning: the pose loss decreases and its gradients reach keypoints and confidences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from e2e_segpose.losses import SegPoseLoss, pose_loss
+from e2e_segpose.model import SegPoseNet
+from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
+from e2e_segpose.train.finetune import E2EConfig, PoseTerm, load_e2e_recipe
+from e2e_segpose.train.recipe import Recipe
+
+
+def test_pose_loss_by_hand():
+    points = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]], dtype=torch.float64)
+    eye, zero = torch.eye(3, dtype=torch.float64)[None], torch.zeros(1, 3, dtype=torch.float64)
+    shifted = torch.tensor([[0.0, 0.02, 0.0]], dtype=torch.float64)
+    d = torch.tensor([0.2], dtype=torch.float64)
+    # a pure translation of 2 cm: ADD = 0.02 m = 0.1 diameters, and ADD-S is the same here
+    assert float(pose_loss(eye, shifted, eye, zero, points, d, torch.tensor([False]))) == pytest.approx(0.1)
+    # swapping the two points is free for ADD-S, costs 0.1 m per point for ADD
+    flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))[None]
+    t_flip = torch.tensor([[0.1, 0.0, 0.0]], dtype=torch.float64)
+    assert float(pose_loss(flip, t_flip, eye, zero, points, d, torch.tensor([True]))) == pytest.approx(0.0, abs=1e-12)
+    assert float(pose_loss(flip, t_flip, eye, zero, points, d, torch.tensor([False]))) == pytest.approx(0.5)
+    assert float(pose_loss(eye, shifted * 100, eye, zero, points, d, torch.tensor([False]), cap=1.0)) == 1.0
+
+
+@pytest.fixture(scope="module")
+def tiny_batch(tmp_path_factory, objects):
+    """Two rendered 128x96 images of two embedded objects each, as a training batch."""
+    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.synth import generate_split
+    from e2e_segpose.geometry import intrinsics_matrix
+
+    root = tmp_path_factory.mktemp("e2e")
+    K = intrinsics_matrix(300.0, 300.0, 63.5, 47.5)
+    generate_split(root, "train", n=2, width=128, height=96, K=K, min_objects=2, max_objects=2, seed=3, progress=False)
+    samples = BopDataset(root, "train")
+    recipe = Recipe.from_dict({"data": {"image_width": 128, "image_height": 96, "input_width": 128, "input_height": 96}})
+    dataset = TrainingSet(samples, samples.objects, recipe, augment=False)
+    return samples.objects, collate([dataset[0], dataset[1]])
+
+
+def _regression_weight(model: SegPoseNet) -> torch.Tensor:
+    return next(p for name, p in model.reg_stream.out.named_parameters() if name.endswith("weight"))
+
+
+def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(tiny_batch):
+    objects, batch = tiny_batch
+    torch.manual_seed(0)
+    model = SegPoseNet(len(objects), backbone="tiny")
+    # first overfit the batch with the paper's losses so that RANSAC-EPnP has a start
+    criterion = SegPoseLoss(torch.ones(len(objects) + 1))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(150):
+        opt.zero_grad()
+        criterion(model(batch.images), batch.cls, batch.kp2d).total.backward()
+        opt.step()
+
+    term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2))
+    opt = torch.optim.SGD(model.parameters(), lr=1e-4)
+    losses = []
+    for step in range(8):
+        opt.zero_grad()
+        pose = term(model(batch.images), batch)
+        assert pose["pose_used"] >= 2, pose
+        pose["loss_pose"].backward()
+        if step == 0:
+            grad = _regression_weight(model).grad  # (3N, C, 1, 1): N confidences, N x, N y
+            n = model.num_keypoints
+            assert grad[:n].abs().sum() > 0, "no gradient reached the confidence outputs"
+            assert grad[n:].abs().sum() > 0, "no gradient reached the keypoint outputs"
+        losses.append(float(pose["loss_pose"].detach()))
+        opt.step()
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):
+    recipe, config = load_e2e_recipe("e2e_demo")
+    assert recipe.model.backbone == "tiny" and config.pose_weight > 0
+    assert load_e2e_recipe("e2e_lmo")[0].model.backbone == "darknet53"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[e2e]\npose_wieght = 1.0\n")
+    with pytest.raises(ValueError, match="pose_wieght"):
+        load_e2e_recipe(bad)

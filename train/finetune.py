@@ -1,0 +1,202 @@
+"""End-to-end fine-tuning: the baseline network trained through the weighted PnP on a pose loss.
+
+For each ground-truth instance of a batch, the cells of its target mask give their N predicted
+keypoints (pixels of the network input) with their confidences as weights; a B-n selection on
+the detached predictions and seeded RANSAC-EPnP give the starting pose; the weighted PnP
+(:func:`e2e_segpose.wpnp.refine_poses`, implicit gradients) gives the pose, and the pose loss
+(:func:`e2e_segpose.losses.pose_loss`: ADD / ADD-S over the diameter, capped) is added to the
+paper's losses, which stay as regularisers:
+
+    L = seg_weight L_seg + beta L_pos + gamma L_conf + pose_weight L_pose
+
+Guards: instances with fewer than ``min_cells`` cells, no RANSAC pose, or a weighted PnP that
+did not converge are skipped (``L_pose`` is the mean over the rest, 0 if none); weights are
+normalised per instance (mean 1) so the confidences can neither collapse nor explode through
+the pose term; gradients are clipped (``[optim] grad_clip``). Logging, checkpoints, resume and
+progress are those of baseline training (:mod:`e2e_segpose.train.loop`).
+
+The recipe is a baseline recipe plus an ``[e2e]`` table (keys of :class:`E2EConfig`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from e2e_segpose.data.bop import BopDataset
+from e2e_segpose.fusion import FusionConfig, ransac_epnp, select_correspondences
+from e2e_segpose.losses import SegPoseLoss, pose_loss
+from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
+from e2e_segpose.objects import ObjectModel
+from e2e_segpose.pipeline import match_objects, object_records, select_device
+from e2e_segpose.train.baseline import epoch_loader, make_optimizer, step_decay
+from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
+from e2e_segpose.train.loop import TrainingRun, fit
+from e2e_segpose.train.recipe import Recipe, load_recipe
+from e2e_segpose.wpnp import instance_from_cells, refine_poses
+
+__all__ = ["E2EConfig", "PoseTerm", "load_e2e_recipe", "finetune"]
+
+
+@dataclass(frozen=True)
+class E2EConfig:
+    """The ``[e2e]`` table of a fine-tuning recipe.
+
+    Attributes:
+        pose_weight: lambda, weight of ``L_pose``.
+        seg_weight: weight of ``L_seg`` (``beta``, ``gamma`` of ``[loss]`` weigh the others).
+        init_strategy: selection for the RANSAC-EPnP start (``B-n``).
+        min_cells: instances with fewer target cells are skipped.
+        num_points: model points per object for the pose loss.
+        loss_cap: per-instance pose loss cap, in diameters.
+        max_iters: Levenberg-Marquardt iterations of the weighted PnP.
+    """
+
+    pose_weight: float = 1.0
+    seg_weight: float = 1.0
+    init_strategy: str = "B-10"
+    min_cells: int = 4
+    num_points: int = 128
+    loss_cap: float = 1.0
+    max_iters: int = 30
+
+
+def load_e2e_recipe(name_or_path: str | Path) -> tuple[Recipe, E2EConfig]:
+    """A recipe with its ``[e2e]`` table (unknown keys in it are errors)."""
+    recipe = load_recipe(name_or_path, extra_tables=("e2e",))
+    table = dict(recipe.extra.get("e2e", {}))
+    allowed = {f.name for f in fields(E2EConfig)}
+    bad = set(table) - allowed
+    if bad:
+        raise ValueError(f"recipe {recipe.name!r}: unknown key(s) {sorted(bad)} in [e2e]; allowed {sorted(allowed)}")
+    return recipe, E2EConfig(**table)
+
+
+class PoseTerm:
+    """``L_pose`` of a batch (see the module docstring), with counts for the log.
+
+    Args:
+        objects: the network's objects, class ``k`` = ``objects[k - 1]``.
+        input_size: network input ``(W, H)``; keypoints are in its pixels.
+        config: the ``[e2e]`` settings.
+    """
+
+    def __init__(self, objects: list[ObjectModel], input_size: tuple[int, int], config: E2EConfig):
+        self.input_size = input_size
+        self.config = config
+        self.keypoints = [torch.from_numpy(o.keypoints) for o in objects]
+        rng = np.random.default_rng(0)
+        count = min(config.num_points, *(len(o.points) for o in objects))
+        self.points = torch.from_numpy(np.stack([o.points[rng.choice(len(o.points), size=count, replace=False)] for o in objects]))
+        self.diameter = torch.tensor([o.diameter for o in objects], dtype=torch.float64)
+        self.symmetric = torch.tensor([o.symmetric for o in objects])
+
+    def __call__(self, output: SegPoseOutput, batch: TrainingBatch) -> dict[str, torch.Tensor]:
+        """``{"loss_pose": L_pose, "pose_used": instances used, "pose_seen": instances seen}``."""
+        instances, starts, cameras, truths = [], [], [], []
+        seen = 0
+        fusion = FusionConfig()
+        for b, j in (batch.inst_class > 0).nonzero().tolist():
+            k = int(batch.inst_class[b, j])
+            cells = (batch.instance[b].flatten() == j).nonzero().flatten()
+            seen += 1
+            if cells.numel() < self.config.min_cells:
+                continue
+            inst = instance_from_cells(output, b, cells, k, self.input_size)
+            corr = select_correspondences(inst, self.keypoints[k - 1], self.config.init_strategy, config=fusion)
+            start = ransac_epnp(corr, batch.K[b].cpu().numpy(), config=fusion)
+            if start is None:
+                continue
+            instances.append(inst)
+            starts.append(start)
+            cameras.append(batch.K[b])
+            truths.append((b, j, k))
+        zero = output.kp_offsets.sum() * 0.0
+        if not instances:
+            return {"loss_pose": zero, "pose_used": torch.tensor(0.0), "pose_seen": torch.tensor(float(seen))}
+        device = output.kp_offsets.device
+        result = refine_poses(
+            instances,
+            [self.keypoints[k - 1] for _, _, k in truths],
+            torch.from_numpy(np.stack([s.R for s in starts])),
+            torch.from_numpy(np.stack([s.t for s in starts])),
+            torch.stack(cameras),
+            max_iters=self.config.max_iters,
+        )
+        b_idx = torch.tensor([b for b, _, _ in truths], device=device)
+        j_idx = torch.tensor([j for _, j, _ in truths], device=device)
+        classes = torch.tensor([k - 1 for _, _, k in truths])
+        losses = pose_loss(
+            result.R,
+            result.t,
+            batch.inst_R[b_idx, j_idx].to(result.R),
+            batch.inst_t[b_idx, j_idx].to(result.R),
+            self.points[classes].to(result.R),
+            self.diameter[classes].to(result.R),
+            self.symmetric[classes].to(device),
+            cap=self.config.loss_cap,
+        )
+        used = result.converged
+        mean = (losses * used).sum() / used.sum().clamp_min(1)
+        return {"loss_pose": mean.to(output.kp_offsets.dtype) + zero, "pose_used": used.sum().float(), "pose_seen": torch.tensor(float(seen))}
+
+
+def finetune(
+    checkpoint: str | Path,
+    recipe: Recipe,
+    config: E2EConfig,
+    data_root: str | Path,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    device: str | None = None,
+) -> list[dict[str, float]]:
+    """Fine-tune a baseline checkpoint end to end; writes what baseline training writes."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(recipe.seed)
+    network, meta = load_checkpoint(checkpoint)
+    arch = meta["architecture"]
+    if arch["backbone"] != recipe.model.backbone or arch["num_keypoints"] != recipe.model.num_keypoints:
+        raise ValueError(f"recipe [model] {asdict(recipe.model)} does not match the checkpoint's architecture {arch}")
+    class_weights = (meta.get("extra") or {}).get("class_weights")
+    if class_weights is None:
+        raise ValueError(f"{checkpoint} stores no class weights: is it a baseline training checkpoint?")
+    samples = BopDataset(data_root, recipe.data.split)
+    objects = match_objects(meta["objects"], samples.objects, recipe.data.symmetric_ids)
+    dataset = TrainingSet(samples, objects, recipe)
+    (out_dir / "recipe.json").write_text(json.dumps(dict(recipe.to_dict(), base_checkpoint=str(checkpoint)), indent=2))
+
+    dev = select_device(device)
+    model: SegPoseNet = network.to(dev)
+    weights = torch.tensor(class_weights, dtype=torch.float32, device=dev)
+    criterion = SegPoseLoss(weights, beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau, focal_gamma=recipe.loss.focal_gamma)
+    pose_term = PoseTerm(objects, (recipe.data.input_width, recipe.data.input_height), config)
+    optimizer = make_optimizer(model.parameters(), recipe.optim)
+
+    def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
+        batch = batch.to(dev)
+        output = model(batch.images)
+        terms = criterion(output, batch.cls, batch.kp2d)
+        pose = pose_term(output, batch)
+        total = config.seg_weight * terms.seg + recipe.loss.beta * terms.pos + recipe.loss.gamma * terms.conf + config.pose_weight * pose["loss_pose"]
+        return {"loss": total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf, **pose}
+
+    run = TrainingRun(
+        model=model,
+        optimizer=optimizer,
+        lr_at=step_decay(recipe.optim),
+        epochs=recipe.optim.epochs,
+        out_dir=out_dir,
+        recipe=recipe.to_dict(),
+        objects=object_records(objects),
+        extra={"class_weights": list(class_weights), "camera": (meta.get("extra") or {}).get("camera"), "base_checkpoint": str(checkpoint)},
+        grad_clip=recipe.optim.grad_clip,
+        seed=recipe.seed,
+        title=f"finetune {recipe.name}",
+    )
+    return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
