@@ -48,7 +48,9 @@ def _ascii_ply(path: Path, half_mm: tuple[float, float, float], colour: tuple[in
         f"element face {len(box.faces)}", "property list uchar int vertex_indices", "end_header",
     ]  # fmt: skip
     normals = box.vertex_normals
-    lines += [" ".join(f"{v:.6f}" for v in (*p, *n)) + " " + " ".join(map(str, colour)) for p, n in zip(box.vertices, normals)]
+    lines += [
+        " ".join(f"{v:.6f}" for v in (*p, *n)) + " " + " ".join(map(str, colour)) for p, n in zip(box.vertices, normals)
+    ]
     lines += ["3 " + " ".join(map(str, f)) for f in box.faces]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
@@ -65,7 +67,9 @@ def _pose(rng, depth_mm: float) -> tuple[list[float], list[float]]:
     return [float(v) for v in R.reshape(9)], t
 
 
-def _write_scene(scene_dir: Path, images: dict[int, tuple[list[float], list[int]]], rng, ext: str = "png", size=(480, 640)) -> dict:
+def _write_scene(
+    scene_dir: Path, images: dict[int, tuple[list[float], list[int]]], rng, ext: str = "png", size=(480, 640)
+) -> dict:
     """A scene in BOP layout; ``images`` maps im_id -> (cam_K, obj_ids). Returns the truth."""
     camera, gt, info, truth = {}, {}, {}, {}
     for im_id, (K, obj_ids) in images.items():
@@ -75,7 +79,9 @@ def _write_scene(scene_dir: Path, images: dict[int, tuple[list[float], list[int]
             R, t = _pose(rng, float(rng.uniform(600, 1100)))
             gts.append({"cam_R_m2c": R, "cam_t_m2c": t, "obj_id": obj_id})
             mask = np.zeros(size, np.uint8)
-            cv2.circle(mask, (int(rng.integers(50, size[1] - 50)), int(rng.integers(50, size[0] - 50))), 30 + 5 * k, 255, -1)
+            cv2.circle(
+                mask, (int(rng.integers(50, size[1] - 50)), int(rng.integers(50, size[0] - 50))), 30 + 5 * k, 255, -1
+            )
             infos.append(
                 {"bbox_obj": [1, 2, 3, 4], "bbox_visib": [1, 2, 3, 4], "px_count_all": 4000, "px_count_valid": 3900,
                  "px_count_visib": int((mask > 0).sum()), "visib_fract": round(0.2 + 0.15 * k, 3)}
@@ -98,7 +104,7 @@ def _write_scene(scene_dir: Path, images: dict[int, tuple[list[float], list[int]
 
 
 def _models(models_dir: Path, info: dict[int, dict]) -> None:
-    for obj_id, entry in info.items():
+    for obj_id in info:
         _ascii_ply(models_dir / f"obj_{obj_id:06d}.ply", (30.0 + obj_id, 20.0, 40.0), (10 * obj_id, 100, 200))
     _dump(models_dir / "models_info.json", {str(k): v for k, v in info.items()})
 
@@ -110,7 +116,15 @@ def lmo(tmp_path, rng) -> tuple[Path, dict]:
     _models(
         root / "models",
         {
-            1: {"diameter": 102.099, "min_x": -37.9343, "min_y": -38.7996, "min_z": -45.8845, "size_x": 75.8686, "size_y": 77.5992, "size_z": 91.769},
+            1: {
+                "diameter": 102.099,
+                "min_x": -37.9343,
+                "min_y": -38.7996,
+                "min_z": -45.8845,
+                "size_x": 75.8686,
+                "size_y": 77.5992,
+                "size_z": 91.769,
+            },
             5: {"diameter": 201.404},
             6: {"diameter": 154.546},
             10: {"diameter": 164.628, "symmetries_discrete": [flip]},
@@ -168,6 +182,8 @@ def test_lmo_models_metres_and_symmetries(lmo):
     np.testing.assert_array_equal(models[1].mesh.visual.vertex_colors[0, :3], [50, 100, 200])
     paper = read_models(root / "models", symmetric_ids={10, 11, 5})
     assert [m.symmetric for m in paper] == [False, True, False, True, True]
+    named = BopDataset(root, "test", names={1: "ape", 5: "can"}).objects
+    assert [m.name for m in named[:3]] == ["ape", "can", "obj_000006"]
 
 
 @pytest.fixture
@@ -175,8 +191,14 @@ def ycbv(tmp_path, rng) -> tuple[Path, dict]:
     root = tmp_path / "ycbv"
     _models(root / "models", {1: {"diameter": 172.063}, 2: {"diameter": 269.573}})
     _models(root / "models_fine", {1: {"diameter": 172.1}, 2: {"diameter": 269.6}})
-    _dump(root / "camera_uw.json", {"fx": 1066.778, "fy": 1067.487, "cx": 312.9869, "cy": 241.3109, "width": 640, "height": 480})
-    _dump(root / "camera_cmu.json", {"fx": 1077.836, "fy": 1078.189, "cx": 323.7872, "cy": 279.6921, "width": 640, "height": 480})
+    _dump(
+        root / "camera_uw.json",
+        {"fx": 1066.778, "fy": 1067.487, "cx": 312.9869, "cy": 241.3109, "width": 640, "height": 480},
+    )
+    _dump(
+        root / "camera_cmu.json",
+        {"fx": 1077.836, "fy": 1078.189, "cx": 323.7872, "cy": 279.6921, "width": 640, "height": 480},
+    )
     truth = {
         "test": _write_scene(root / "test" / "000048", {1: (YCBV_UW_K, [1, 2])}, rng),
         "real_uw": _write_scene(root / "train_real" / "000000", {1: (YCBV_UW_K, [2]), 2: (YCBV_UW_K, [1, 2])}, rng),
@@ -226,12 +248,20 @@ def _random_sample(rng, scene_id: int, im_id: int, obj_ids: list[int], size=(30,
         )
         for o in obj_ids
     ]
-    K = np.array([[rng.uniform(400, 600), 0.0, rng.uniform(10, 30)], [0.0, rng.uniform(400, 600), rng.uniform(10, 20)], [0.0, 0.0, 1.0]])
+    K = np.array(
+        [
+            [rng.uniform(400, 600), 0.0, rng.uniform(10, 30)],
+            [0.0, rng.uniform(400, 600), rng.uniform(10, 20)],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     return Sample(rng.integers(0, 256, size=(*size, 3), dtype=np.uint8), K, instances, scene_id, im_id)
 
 
 def test_write_then_read_round_trip(tmp_path, rng):
-    samples = [_random_sample(rng, s, i, ids) for s, i, ids in [(1, 4, [3, 1]), (0, 2, [2]), (0, 0, [1, 2, 3]), (1, 0, [])]]
+    samples = [
+        _random_sample(rng, s, i, ids) for s, i, ids in [(1, 4, [3, 1]), (0, 2, [2]), (0, 0, [1, 2, 3]), (1, 0, [])]
+    ]
     write_split(tmp_path / "train", samples)
     (tmp_path / "train" / "notes").mkdir()  # not a scene folder: ignored
     ds = BopDataset(tmp_path, "train")
@@ -304,7 +334,9 @@ def test_bad_json_names_the_file(lmo):
     (scene / "scene_gt.json").write_text('{"3": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0], "cam_t_m2c": [0, 0, 1]}]}')
     with pytest.raises(ValueError, match=r"scene_gt.json.*cam_R_m2c"):
         BopDataset(root, "test")
-    (scene / "scene_gt.json").write_text('{"3": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 1]}]}')
+    (scene / "scene_gt.json").write_text(
+        '{"3": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 1]}]}'
+    )
     with pytest.raises(ValueError, match=r"scene_gt.json.*cam_t_m2c"):
         BopDataset(root, "test")
 

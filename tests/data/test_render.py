@@ -37,7 +37,9 @@ def _inside_quad(quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a, b = hull, np.roll(hull, -1, axis=0)
     edge = b - a
     # signed distance of each centre to each edge line (positive inside for this orientation)
-    cross = (edge[None, :, 0] * (centres[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (centres[:, None, 0] - a[None, :, 0]))
+    cross = edge[None, :, 0] * (centres[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (
+        centres[:, None, 0] - a[None, :, 0]
+    )
     dist = cross / np.linalg.norm(edge, axis=1)[None, :]
     dist *= np.sign(np.sum(dist, axis=1, keepdims=True).mean())  # orientation-free
     inside = (dist > 0).all(axis=1).reshape(H, W)
@@ -118,7 +120,11 @@ def test_colour_alpha_and_compositing(renderer):
 
 def _scene(rng, objects, count):
     return [
-        (objects[i % len(objects)], random_rotation(rng), np.array([rng.uniform(-0.09, 0.09), rng.uniform(-0.06, 0.06), rng.uniform(0.35, 0.6)]))
+        (
+            objects[i % len(objects)],
+            random_rotation(rng),
+            np.array([rng.uniform(-0.09, 0.09), rng.uniform(-0.06, 0.06), rng.uniform(0.35, 0.6)]),
+        )
         for i in range(count)
     ]
 

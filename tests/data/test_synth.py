@@ -42,7 +42,10 @@ def test_split_reads_back_with_the_poses_and_masks_rendered(ref_split, objects):
     ds = BopDataset(ref_split, "train")
     assert ds.image_ids == [(0, i) for i in range(N)]
     assert [o.obj_id for o in ds.objects] == [1, 2, 3, 4, 5, 6]
-    maker = ImageMaker(SynthSettings(seed=3, width=W, height=H, K=tuple(default_intrinsics(W, H).reshape(9)), image_format="png"), objects)
+    maker = ImageMaker(
+        SynthSettings(seed=3, width=W, height=H, K=tuple(default_intrinsics(W, H).reshape(9)), image_format="png"),
+        objects,
+    )
     renderer = Renderer(W, H)
     by_id = {o.obj_id: o for o in objects}
     info = json.loads((ref_split / "train" / "000000" / "scene_gt_info.json").read_text())
@@ -71,7 +74,9 @@ def test_deterministic_and_independent_of_workers(ref_split, tmp_path):
     assert _synth(tmp_path / "w2", "--workers", "2") == 0
     assert _files(tmp_path / "w2") == _files(ref_split)
     assert _synth(tmp_path / "s4", "--seed", "4", n=2) == 0
-    assert (tmp_path / "s4" / "train/000000/rgb/000000.png").read_bytes() != (ref_split / "train/000000/rgb/000000.png").read_bytes()
+    assert (tmp_path / "s4" / "train/000000/rgb/000000.png").read_bytes() != (
+        ref_split / "train/000000/rgb/000000.png"
+    ).read_bytes()
 
 
 def test_interrupted_run_keeps_complete_images_and_resumes(ref_split, tmp_path, monkeypatch, capsys):
@@ -148,7 +153,9 @@ def _coloured_box(obj_id: int, extents, colour) -> ObjectModel:
 
 def test_user_models_and_background_images(tmp_path):
     models = tmp_path / "my_models"
-    write_models([_coloured_box(11, (0.1, 0.05, 0.08), (250, 0, 0)), _coloured_box(12, (0.06, 0.06, 0.15), (0, 0, 250))], models)
+    write_models(
+        [_coloured_box(11, (0.1, 0.05, 0.08), (250, 0, 0)), _coloured_box(12, (0.06, 0.06, 0.15), (0, 0, 250))], models
+    )
     backgrounds = tmp_path / "bg"
     backgrounds.mkdir()
     for name, colour in (("a.png", (0, 200, 0)), ("b.jpg", (200, 200, 200))):
@@ -202,3 +209,12 @@ def test_sample_scene_ranges(objects):
             assert 0.05 * 640 - 1e-6 <= u <= 0.95 * 640 + 1e-6 and 0.05 * 480 - 1e-6 <= v <= 0.95 * 480 + 1e-6
         ids = [m.obj_id for m, _, _ in spec.objects_and_poses]
         assert 3 <= len(ids) <= 6 and len(set(ids)) == len(ids)
+
+
+def test_unreadable_background_image_is_named(tmp_path, capsys):
+    backgrounds = tmp_path / "bg"
+    backgrounds.mkdir()
+    (backgrounds / "broken.jpg").write_bytes(b"not a jpeg")
+    assert _synth(tmp_path / "out", "--backgrounds", str(backgrounds), n=1) == 2
+    assert "broken.jpg" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "train" / "000000" / "scene_gt.json").exists()
