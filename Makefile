@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install demo test bench clean
+.PHONY: install theseus demo compare test bench clean
 
 install: $(STAMP)
 
@@ -20,8 +20,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $@
 
+# Optional: the theseus reference backend of the weighted PnP (its tests skip without it).
+theseus: $(STAMP)
+	dpkg -s libsuitesparse-dev >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq libsuitesparse-dev)
+	$(BIN)/python -m pip install -q scikit-sparse==0.4.16
+	$(BIN)/python -m pip install -q --no-build-isolation theseus-ai==0.2.3 torchlie torchkin semantic-version
+
 demo: $(STAMP)
 	$(BIN)/segpose demo --out $(DEMO_OUT)
+
+# Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md
+compare: $(STAMP)
+	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data --out $(DEMO_OUT)/compare
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

@@ -3,7 +3,7 @@
 Each subcommand lives in its own module under :mod:`e2e_segpose.commands` and exposes
 ``add_parser(subparsers)``, which registers its arguments and sets ``func`` (called with the
 parsed namespace; its return value is the exit status). Modules are discovered, so adding a
-subcommand means adding one module.
+subcommand means adding one module; modules whose name starts with ``_`` are shared helpers.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue  # shared helpers, not subcommands
         importlib.import_module(f"{commands.__name__}.{info.name}").add_parser(subparsers)
     return parser
 

@@ -10,6 +10,15 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import torch  # noqa: E402
+
+# The tests run many small tensor ops; on a 2-core machine a second intra-op thread mostly
+# adds contention (and oversubscribes the cores when anything else runs beside the tests).
+torch.set_num_threads(int(os.environ.get("SEGPOSE_TEST_THREADS", "1")))
+
+from e2e_segpose.geometry import intrinsics_matrix  # noqa: E402
+from e2e_segpose.train.recipe import Recipe  # noqa: E402
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -37,3 +46,37 @@ def objects():
     from e2e_segpose.data.embedded import embedded_objects
 
     return embedded_objects()
+
+
+# a tiny rendered BOP dataset shared by the training and pipeline tests
+
+TINY_SIZE = {"image_width": 128, "image_height": 96, "input_width": 128, "input_height": 96}
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory):
+    """``root/train``: 4 rendered 128x96 images with two embedded objects each."""
+    from e2e_segpose.data.synth import generate_split
+
+    root = tmp_path_factory.mktemp("tiny_bop")
+    K = intrinsics_matrix(300.0, 300.0, 63.5, 47.5)
+    generate_split(root, "train", n=4, width=128, height=96, K=K, min_objects=2, max_objects=2, seed=3, progress=False)
+    return root
+
+
+def _tiny_recipe(**optim) -> Recipe:
+    return Recipe.from_dict(
+        {
+            "model": {"backbone": "tiny"},
+            "data": TINY_SIZE,
+            "optim": {"batch_size": 2, "optimizer": "adam", "lr": 1e-3, **optim},
+            "augment": {name: {"p": 0.0} for name in ("affine", "erasing", "luminance", "noise")},
+            "name": "tiny",
+        }
+    )
+
+
+@pytest.fixture
+def tiny_recipe():
+    """``tiny_recipe(**optim)``: the tiny backbone on the tiny images, batch 2, Adam, no augmentation."""
+    return _tiny_recipe

@@ -26,7 +26,7 @@ from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
-__all__ = ["train_baseline", "step_decay", "make_optimizer", "epoch_loader", "training_class_weights"]
+__all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights"]
 
 
 def step_decay(optim: OptimConfig) -> Callable[[int], float]:
@@ -41,6 +41,31 @@ def make_optimizer(parameters, optim: OptimConfig) -> torch.optim.Optimizer:
     if optim.optimizer == "adam":
         return torch.optim.Adam(params, lr=optim.lr, betas=(optim.momentum, 0.999), weight_decay=optim.weight_decay)
     return torch.optim.SGD(params, lr=optim.lr, momentum=optim.momentum, weight_decay=optim.weight_decay)
+
+
+def paper_loss(recipe: Recipe, class_weights: torch.Tensor) -> SegPoseLoss:
+    """``L_seg + beta L_pos + gamma L_conf`` with the recipe's ``[loss]`` settings."""
+    loss = recipe.loss
+    return SegPoseLoss(class_weights, beta=loss.beta, gamma=loss.gamma, tau=loss.tau, focal_gamma=loss.focal_gamma)
+
+
+def training_run(
+    model: torch.nn.Module, recipe: Recipe, objects: Sequence[ObjectModel], out_dir: Path, extra: dict, title: str
+) -> TrainingRun:
+    """The :class:`TrainingRun` of a recipe: its optimiser, schedule, epochs, clipping and seed."""
+    return TrainingRun(
+        model=model,
+        optimizer=make_optimizer(model.parameters(), recipe.optim),
+        lr_at=step_decay(recipe.optim),
+        epochs=recipe.optim.epochs,
+        out_dir=out_dir,
+        recipe=recipe.to_dict(),
+        objects=object_records(objects),
+        extra=extra,
+        grad_clip=recipe.optim.grad_clip,
+        seed=recipe.seed,
+        title=title,
+    )
 
 
 def training_class_weights(dataset: TrainingSet, cache: Path) -> torch.Tensor:
@@ -107,27 +132,15 @@ def train_baseline(
 
     dev = select_device(device)
     model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone).to(dev)
-    criterion = SegPoseLoss(class_weights.to(dev), beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau, focal_gamma=recipe.loss.focal_gamma)
-    optimizer = make_optimizer(model.parameters(), recipe.optim)
+    criterion = paper_loss(recipe, class_weights.to(dev))
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
         terms = criterion(model(batch.images), batch.cls, batch.kp2d)
         return {"loss": terms.total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf}
 
-    run = TrainingRun(
-        model=model,
-        optimizer=optimizer,
-        lr_at=step_decay(recipe.optim),
-        epochs=recipe.optim.epochs,
-        out_dir=out_dir,
-        recipe=recipe.to_dict(),
-        objects=object_records(objects),
-        extra={"class_weights": class_weights.tolist(), "camera": _first_camera(samples)},
-        grad_clip=recipe.optim.grad_clip,
-        seed=recipe.seed,
-        title=f"train {recipe.name}",
-    )
+    extra = {"class_weights": class_weights.tolist(), "camera": _first_camera(samples)}
+    run = training_run(model, recipe, objects, out_dir, extra, title=f"train {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
 
 

@@ -29,13 +29,13 @@ import torch
 
 from e2e_segpose.data.bop import BopDataset
 from e2e_segpose.fusion import FusionConfig, ransac_epnp, select_correspondences
-from e2e_segpose.losses import SegPoseLoss, pose_loss
+from e2e_segpose.losses import pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.pipeline import match_objects, object_records, select_device
-from e2e_segpose.train.baseline import epoch_loader, make_optimizer, step_decay
+from e2e_segpose.pipeline import match_objects, select_device
+from e2e_segpose.train.baseline import epoch_loader, paper_loss, training_run
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
-from e2e_segpose.train.loop import TrainingRun, fit
+from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import Recipe, load_recipe
 from e2e_segpose.wpnp import instance_from_cells, refine_poses
 
@@ -174,9 +174,8 @@ def finetune(
     dev = select_device(device)
     model: SegPoseNet = network.to(dev)
     weights = torch.tensor(class_weights, dtype=torch.float32, device=dev)
-    criterion = SegPoseLoss(weights, beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau, focal_gamma=recipe.loss.focal_gamma)
+    criterion = paper_loss(recipe, weights)
     pose_term = PoseTerm(objects, (recipe.data.input_width, recipe.data.input_height), config)
-    optimizer = make_optimizer(model.parameters(), recipe.optim)
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
@@ -186,17 +185,6 @@ def finetune(
         total = config.seg_weight * terms.seg + recipe.loss.beta * terms.pos + recipe.loss.gamma * terms.conf + config.pose_weight * pose["loss_pose"]
         return {"loss": total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf, **pose}
 
-    run = TrainingRun(
-        model=model,
-        optimizer=optimizer,
-        lr_at=step_decay(recipe.optim),
-        epochs=recipe.optim.epochs,
-        out_dir=out_dir,
-        recipe=recipe.to_dict(),
-        objects=object_records(objects),
-        extra={"class_weights": list(class_weights), "camera": (meta.get("extra") or {}).get("camera"), "base_checkpoint": str(checkpoint)},
-        grad_clip=recipe.optim.grad_clip,
-        seed=recipe.seed,
-        title=f"finetune {recipe.name}",
-    )
+    extra = {"class_weights": list(class_weights), "camera": (meta.get("extra") or {}).get("camera"), "base_checkpoint": str(checkpoint)}
+    run = training_run(model, recipe, objects, out_dir, extra, title=f"finetune {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)

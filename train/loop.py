@@ -28,7 +28,7 @@ from tqdm import tqdm
 from e2e_segpose.model import load_checkpoint, save_checkpoint
 from e2e_segpose.train.history import plot_history, write_history_csv
 
-__all__ = ["TrainingRun", "fit", "CHECKPOINT_NAME"]
+__all__ = ["TrainingRun", "fit", "export_weights", "install_pretrained", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -137,3 +137,36 @@ def fit(
         plot_history(history, run.out_dir / "loss.png", title=run.title)
         tqdm.write(f"{run.title} epoch {epoch + 1}/{run.epochs}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k.startswith("loss")))
     return history
+
+
+def export_weights(checkpoint: str | Path, destination: str | Path) -> Path:
+    """Copy a training checkpoint without its optimiser state (for sharing; about a third the size).
+
+    The result still holds the weights, recipe, objects, class weights, camera and history, so it
+    evaluates, predicts and fine-tunes like the original, but cannot ``--resume`` its training.
+    """
+    model, meta = load_checkpoint(checkpoint)
+    extra = {k: v for k, v in (meta.get("extra") or {}).items() if k != "optimizer"}
+    return save_checkpoint(destination, model, recipe=meta["recipe"], objects=meta["objects"], extra=extra)
+
+
+def install_pretrained(checkpoint: str | Path, out_dir: Path, recipe: dict[str, Any]) -> Path:
+    """Put a shipped checkpoint in ``out_dir`` as if training had written it there.
+
+    Writes ``checkpoint.pt``, ``history.csv`` and ``loss.png`` (from the history it stores).
+
+    Raises:
+        ValueError: it was trained with another recipe (name, model or data settings differ).
+    """
+    model, meta = load_checkpoint(checkpoint)
+    stored = meta.get("recipe") or {}
+    for key in ("name", "model", "data"):
+        if stored.get(key) != recipe.get(key):
+            raise ValueError(f"{checkpoint} was trained with recipe {key} {stored.get(key)!r}, not {recipe.get(key)!r}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    extra = meta.get("extra") or {}
+    save_checkpoint(out_dir / CHECKPOINT_NAME, model, recipe=stored, objects=meta["objects"], extra=extra)
+    history = list(extra.get("history", []))
+    write_history_csv(history, out_dir / "history.csv")
+    plot_history(history, out_dir / "loss.png", title=f"train {stored.get('name', '')} (pretrained)")
+    return out_dir / CHECKPOINT_NAME

@@ -1,7 +1,8 @@
 """``segpose demo --out DIR``: the whole paper-faithful pipeline on the embedded objects, on CPU.
 
 1. ``DIR/data``: a synthetic training split and a held-out, heavily occluded test split;
-2. ``DIR/train``: ``SegPoseNet(backbone="tiny")`` trained with the ``demo`` recipe;
+2. ``DIR/train``: ``SegPoseNet(backbone="tiny")`` trained with the ``demo`` recipe (or, with
+   ``--pretrained CKPT``, that checkpoint of the same recipe installed there instead);
 3. ``DIR/report``: per-object tables for every fusion strategy, timings, the loss plot and
    Fig. 3 rows for a few test images, with a ``README.md`` that ties them together.
 
@@ -20,43 +21,51 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("demo", help="synthesise, train, evaluate and report on the embedded objects")
     parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     parser.add_argument("--recipe", default="demo", help="training recipe (default demo)")
-    parser.add_argument("--n-train", type=int, default=400, help="training images (default 400)")
+    parser.add_argument("--n-train", type=int, default=1000, help="training images (default 1000)")
     parser.add_argument("--n-test", type=int, default=60, help="held-out test images (default 60)")
     parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     parser.add_argument("--workers", type=int, default=2, help="processes for the synthesis (default 2)")
     parser.add_argument("--figures", type=int, default=4, help="test images drawn as Fig. 3 rows (default 4)")
     parser.add_argument("--strategies", default=DEMO_STRATEGIES, help=f"fusion strategies (default {DEMO_STRATEGIES})")
+    parser.add_argument(
+        "--pretrained",
+        default=None,
+        help="use this checkpoint of the same recipe instead of training (make demo passes the shipped one)",
+    )
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import shutil
-    from dataclasses import replace
     from pathlib import Path
 
+    from e2e_segpose.commands._shared import with_epochs
     from e2e_segpose.data.bop import BopDataset
     from e2e_segpose.data.synth import generate_split
     from e2e_segpose.evaluate import evaluate, write_report
     from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.predict import Predictor
     from e2e_segpose.train.baseline import train_baseline
-    from e2e_segpose.train.loop import CHECKPOINT_NAME
+    from e2e_segpose.train.loop import CHECKPOINT_NAME, install_pretrained
     from e2e_segpose.train.recipe import load_recipe
 
     out = Path(args.out)
-    recipe = load_recipe(args.recipe)
-    if args.epochs is not None:
-        recipe = replace(recipe, optim=replace(recipe.optim, epochs=args.epochs))
+    recipe = with_epochs(load_recipe(args.recipe), args.epochs)
     size = dict(width=recipe.data.image_width, height=recipe.data.image_height)
     data = out / "data"
     print(f"[1/3] synthetic data in {data}")
     generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
     generate_split(data, "test", n=args.n_test, seed=1, occlusion="heavy", workers=args.workers, **size)
 
-    print(f"[2/3] training {recipe.model.backbone} with recipe {recipe.name!r} in {out / 'train'}")
     checkpoint = out / "train" / CHECKPOINT_NAME
-    train_baseline(recipe, data, out / "train", resume=checkpoint.exists(), device=args.device)
+    if args.pretrained is not None:
+        print(f"[2/3] using the pretrained {args.pretrained} (recipe {recipe.name!r}) in {out / 'train'}")
+        if not checkpoint.exists():
+            install_pretrained(args.pretrained, out / "train", recipe.to_dict())
+    else:
+        print(f"[2/3] training {recipe.model.backbone} with recipe {recipe.name!r} in {out / 'train'}")
+        train_baseline(recipe, data, out / "train", resume=checkpoint.exists(), device=args.device)
 
     report = out / "report"
     print(f"[3/3] evaluating on the held-out split into {report}")

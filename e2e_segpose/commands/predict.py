@@ -31,13 +31,13 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from e2e_segpose.data.images import read_rgb
+    from e2e_segpose.data.bop import read_image
     from e2e_segpose.pipeline import select_device
     from e2e_segpose.predict import Predictor, write_predictions
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    images = [read_rgb(p) for p in args.images]  # fail early, naming the unreadable file
+    images = [read_image(p) for p in args.images]  # fail early, naming the unreadable file
     K = size = None
     if args.camera is not None:
         K = _parse_camera(args.camera)

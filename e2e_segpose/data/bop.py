@@ -241,7 +241,8 @@ def read_models(
         models_dir: the folder.
         symmetric_ids: ids treated as symmetric; ``None`` takes the objects with any
             ``symmetries_discrete`` or ``symmetries_continuous`` in ``models_info.json``.
-        names: optional ``obj_id -> name`` (default ``obj_XXXXXX``).
+        names: optional ``obj_id -> name`` (default: the entry's ``name`` key, which
+            :func:`write_models` adds and BOP tools ignore, else ``obj_XXXXXX``).
         num_points: surface points sampled per object for the metrics.
 
     Returns:
@@ -259,10 +260,11 @@ def read_models(
     if not isinstance(info, dict) or not info:
         raise ValueError(f"{info_path} must map object ids to model info, got {type(info).__name__}")
     entries = sorted(_model_info_entry(info_path, key, value) for key, value in info.items())
+    stored_names = {int(key): str(value["name"]) for key, value in info.items() if isinstance(value.get("name"), str)}
     models = []
     for obj_id, diameter_mm, has_sym in entries:
         symmetric = has_sym if symmetric_ids is None else obj_id in symmetric_ids
-        name = (names or {}).get(obj_id, f"obj_{obj_id:06d}")
+        name = (names or {}).get(obj_id) or stored_names.get(obj_id, f"obj_{obj_id:06d}")
         models.append(
             ObjectModel.load(
                 models_dir / f"obj_{obj_id:06d}.ply",
@@ -298,7 +300,7 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
 
     Each mesh goes to ``obj_XXXXXX.ply`` in millimetres with its vertex colours (or UVs plus
     ``obj_XXXXXX.png`` for textured meshes); ``models_info.json`` gets the diameter,
-    ``min_x/y/z`` and ``size_x/y/z`` in mm and, for symmetric objects,
+    ``min_x/y/z`` and ``size_x/y/z`` in mm, the object's ``name`` (an extra key) and, for symmetric objects,
     ``symmetries_continuous = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]``: the axis is a guess
     that holds for the embedded solids of revolution (made about z), not for arbitrary objects.
     """
@@ -317,7 +319,7 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
             atomic_write_bytes(models_dir / f"{stem}.png", texture)
         atomic_write_bytes(models_dir / f"{stem}.ply", ply)
         lo, hi = obj.mesh.vertices.min(axis=0) * _MM, obj.mesh.vertices.max(axis=0) * _MM
-        entry: dict[str, Any] = {"diameter": obj.diameter * _MM}
+        entry: dict[str, Any] = {"diameter": obj.diameter * _MM, "name": obj.name}
         entry.update({f"min_{a}": float(v) for a, v in zip("xyz", lo)})
         entry.update({f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)})
         if obj.symmetric:

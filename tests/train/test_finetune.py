@@ -10,7 +10,6 @@ from e2e_segpose.losses import SegPoseLoss, pose_loss
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.finetune import E2EConfig, PoseTerm, load_e2e_recipe
-from e2e_segpose.train.recipe import Recipe
 
 
 def test_pose_loss_by_hand():
@@ -28,19 +27,13 @@ def test_pose_loss_by_hand():
     assert float(pose_loss(eye, shifted * 100, eye, zero, points, d, torch.tensor([False]), cap=1.0)) == 1.0
 
 
-@pytest.fixture(scope="module")
-def tiny_batch(tmp_path_factory, objects):
-    """Two rendered 128x96 images of two embedded objects each, as a training batch."""
+@pytest.fixture
+def tiny_batch(tiny_root, tiny_recipe):
+    """The first two tiny images as a training batch."""
     from e2e_segpose.data.bop import BopDataset
-    from e2e_segpose.data.synth import generate_split
-    from e2e_segpose.geometry import intrinsics_matrix
 
-    root = tmp_path_factory.mktemp("e2e")
-    K = intrinsics_matrix(300.0, 300.0, 63.5, 47.5)
-    generate_split(root, "train", n=2, width=128, height=96, K=K, min_objects=2, max_objects=2, seed=3, progress=False)
-    samples = BopDataset(root, "train")
-    recipe = Recipe.from_dict({"data": {"image_width": 128, "image_height": 96, "input_width": 128, "input_height": 96}})
-    dataset = TrainingSet(samples, samples.objects, recipe, augment=False)
+    samples = BopDataset(tiny_root, "train")
+    dataset = TrainingSet(samples, samples.objects, tiny_recipe(), augment=False)
     return samples.objects, collate([dataset[0], dataset[1]])
 
 

@@ -1,0 +1,103 @@
+"""Train -> eval -> predict through the command line, and what bad input gets back."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from e2e_segpose.cli import main
+from e2e_segpose.data.bop import BopDataset
+from e2e_segpose.evaluate import match_estimates
+from e2e_segpose.fusion import PoseEstimate
+from e2e_segpose.pipeline import match_objects
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_root, tmp_path_factory):
+    """A one-epoch tiny checkpoint on the tiny dataset (enough to exercise the pipeline)."""
+    from e2e_segpose.train.baseline import train_baseline
+    from e2e_segpose.train.recipe import Recipe
+
+    from conftest import TINY_SIZE
+
+    out = tmp_path_factory.mktemp("run")
+    recipe = Recipe.from_dict({"model": {"backbone": "tiny"}, "data": TINY_SIZE, "optim": {"epochs": 1, "batch_size": 2}, "name": "tiny"})
+    train_baseline(recipe, tiny_root, out)
+    return out / "checkpoint.pt"
+
+
+def test_eval_writes_tables_for_every_strategy(trained, tiny_root, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main(["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(out), "--strategies", "NF,B-10,wpnp,oracle"]) == 0
+    for name in ("summary.csv", "summary.md", "timings.json", "table_NF.csv", "table_B10.md", "table_wpnp.csv", "table_oracle.md"):
+        assert (out / name).is_file(), name
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings["images"] == 4 and timings["network_ms_per_image_mean"] > 0
+    summary = (out / "summary.csv").read_text().splitlines()
+    assert summary[0].startswith("strategy,REP-5px,ADD-0.1d") and len(summary) == 5
+    assert "| B-10 |" in capsys.readouterr().out
+
+
+def test_predict_writes_poses_and_figures(trained, tiny_root, tmp_path):
+    image = sorted((tiny_root / "train" / "000000" / "rgb").iterdir())[0]
+    out = tmp_path / "pred"
+    assert main(["predict", str(trained), str(image), "--out", str(out)]) == 0
+    poses = json.loads((out / "poses.json").read_text())
+    assert list(poses) == [image.name]
+    assert (out / f"{image.stem}_fig3.png").stat().st_size > 1000
+
+
+def test_bad_input_is_a_clear_error(trained, tiny_root, tmp_path, capsys):
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG not really")
+    assert main(["predict", str(trained), str(corrupt), "--out", str(tmp_path / "p")]) == 2
+    assert "corrupt.png" in capsys.readouterr().err
+    wrong = tmp_path / "wrong.png"
+    from PIL import Image
+
+    Image.fromarray(np.zeros((50, 70, 3), np.uint8)).save(wrong)
+    assert main(["predict", str(trained), str(wrong), "--out", str(tmp_path / "p")]) == 2
+    assert "70x50" in capsys.readouterr().err
+    assert main(["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(tmp_path / "e"), "--strategies", "B-ten"]) == 2
+    assert "B-ten" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path / "nope.pt"), "--data", str(tiny_root), "--split", "train", "--out", str(tmp_path / "e")]) == 2
+    assert "nope.pt" in capsys.readouterr().err
+
+
+def test_a_dataset_of_other_objects_is_refused(trained, tiny_root, tmp_path, capsys):
+    other = tmp_path / "other"
+    shutil.copytree(tiny_root, other)
+    info_path = other / "models" / "models_info.json"
+    info = json.loads(info_path.read_text())
+    info["7"] = info.pop("1")
+    info_path.write_text(json.dumps(info))
+    (other / "models" / "obj_000001.ply").rename(other / "models" / "obj_000007.ply")
+    assert main(["eval", str(trained), "--data", str(other), "--split", "train", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint's object" in err and "1 (can)" in err
+
+
+def test_estimates_are_matched_to_the_right_instances(tiny_root):
+    dataset = BopDataset(tiny_root, "train")
+    sample, objects = dataset[0], dataset.objects
+    # perfect estimates listed in reverse order, plus one spurious estimate of an absent object
+    present = {inst.obj_id for inst in sample.instances}
+    absent = next(o.obj_id for o in objects if o.obj_id not in present)
+    estimates = [PoseEstimate(i.obj_id, i.R, i.t, 1.0, 1, 8, np.arange(8)) for i in reversed(sample.instances)]
+    estimates.append(PoseEstimate(absent, np.eye(3), np.array([0, 0, 1.0]), 1.0, 1, 8, np.arange(8)))
+    results = match_estimates(sample, estimates, objects)
+    assert [r.obj_id for r in results] == [i.obj_id for i in sample.instances]
+    assert all(r.add_m == pytest.approx(0, abs=1e-12) and r.rep_px == pytest.approx(0, abs=1e-9) for r in results)
+    missed = match_estimates(sample, estimates[:1], objects)
+    assert sum(r.detected for r in missed) == 1 and len(missed) == len(sample.instances)
+
+
+def test_match_objects_orders_by_checkpoint_and_overrides_symmetry(objects):
+    records = [{"obj_id": 5, "name": "duck"}, {"obj_id": 1, "name": "can"}]
+    chosen = match_objects(records, objects, symmetric_ids=[5])
+    assert [o.obj_id for o in chosen] == [5, 1] and chosen[0].symmetric and not chosen[1].symmetric
+    with pytest.raises(ValueError, match="9 \\(ghost\\)"):
+        match_objects([{"obj_id": 9, "name": "ghost"}], objects)

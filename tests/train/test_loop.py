@@ -1,0 +1,85 @@
+"""Baseline training runs: files written, resume after an interruption, refusals, export."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from e2e_segpose.model import load_checkpoint
+from e2e_segpose.train import baseline
+from e2e_segpose.train.baseline import train_baseline
+from e2e_segpose.train.loop import export_weights, install_pretrained
+
+
+def _rows(run_dir):
+    with (run_dir / "history.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_interrupted_training_resumes_to_the_same_weights(tiny_root, tiny_recipe, tmp_path, monkeypatch):
+    recipe = tiny_recipe(epochs=3)
+    train_baseline(recipe, tiny_root, tmp_path / "straight")
+    for name in ("checkpoint.pt", "history.csv", "loss.png", "recipe.json", "class_weights.json"):
+        assert (tmp_path / "straight" / name).is_file(), name
+    assert [int(r["epoch"]) for r in _rows(tmp_path / "straight")] == [1, 2, 3]
+
+    # the same run, killed in the middle of its third epoch
+    real_fit = baseline.fit
+
+    def fit_then_die(run, make_loader, step, resume=False):
+        calls = {"n": 0}
+
+        def dying_step(batch):
+            calls["n"] += 1
+            if calls["n"] == 5:  # 2 batches per epoch: this is the first batch of epoch 3
+                raise KeyboardInterrupt
+            return step(batch)
+
+        return real_fit(run, make_loader, dying_step, resume=resume)
+
+    monkeypatch.setattr(baseline, "fit", fit_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train_baseline(recipe, tiny_root, tmp_path / "resumed")
+    monkeypatch.setattr(baseline, "fit", real_fit)
+    assert [int(r["epoch"]) for r in _rows(tmp_path / "resumed")] == [1, 2]
+    with pytest.raises(ValueError, match="--resume"):
+        train_baseline(recipe, tiny_root, tmp_path / "resumed")
+    train_baseline(recipe, tiny_root, tmp_path / "resumed", resume=True)
+    assert [int(r["epoch"]) for r in _rows(tmp_path / "resumed")] == [1, 2, 3]
+
+    a, meta_a = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    b, meta_b = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(x, y, msg=name)
+    assert meta_a["extra"]["history"][-1]["loss"] == pytest.approx(meta_b["extra"]["history"][-1]["loss"])
+
+
+def test_training_lowers_the_loss_and_checkpoints_are_self_describing(tiny_root, tiny_recipe, tmp_path):
+    history = train_baseline(tiny_recipe(epochs=6, lr=3e-3), tiny_root, tmp_path / "run")
+    assert history[-1]["loss"] < 0.9 * history[0]["loss"]
+    _, meta = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert meta["recipe"]["name"] == "tiny" and meta["recipe"]["optim"]["epochs"] == 6
+    assert [o["obj_id"] for o in meta["objects"]] == [1, 2, 3, 4, 5, 6]
+    assert len(meta["objects"][0]["keypoints"]) == 8 and meta["extra"]["camera"]["width"] == 128
+
+    exported = export_weights(tmp_path / "run" / "checkpoint.pt", tmp_path / "shared.pt")
+    assert exported.stat().st_size < 0.6 * (tmp_path / "run" / "checkpoint.pt").stat().st_size
+    installed = install_pretrained(exported, tmp_path / "demo", meta["recipe"])
+    assert [int(r["epoch"]) for r in _rows(tmp_path / "demo")] == list(range(1, 7))
+    assert (tmp_path / "demo" / "loss.png").is_file() and installed.is_file()
+    other = dict(meta["recipe"], name="other")
+    with pytest.raises(ValueError, match="recipe name"):
+        install_pretrained(exported, tmp_path / "demo2", other)
+    with pytest.raises(ValueError, match="not a resumable"):
+        train_baseline(tiny_recipe(epochs=7, lr=3e-3), tiny_root, tmp_path / "demo", resume=True)
+
+
+def test_images_of_another_size_than_the_recipe_are_refused(tiny_root, tiny_recipe, tmp_path):
+    from dataclasses import replace
+
+    recipe = tiny_recipe(epochs=1)
+    recipe = replace(recipe, data=replace(recipe.data, image_width=160))
+    with pytest.raises(ValueError, match="128x96.*160x96"):
+        train_baseline(recipe, tiny_root, tmp_path / "run")
