@@ -26,8 +26,12 @@ theseus: $(STAMP)
 	$(BIN)/python -m pip install -q scikit-sparse==0.4.16
 	$(BIN)/python -m pip install -q --no-build-isolation theseus-ai==0.2.3 torchlie torchkin semantic-version
 
+# Uses the shipped checkpoint when present; `segpose demo --out DIR` without --pretrained trains it
+# (README: the command that reproduces train/pretrained/demo.pt).
+PRETRAINED ?= train/pretrained/demo.pt
+
 demo: $(STAMP)
-	$(BIN)/segpose demo --out $(DEMO_OUT)
+	$(BIN)/segpose demo --out $(DEMO_OUT) $(if $(wildcard $(PRETRAINED)),--pretrained $(PRETRAINED))
 
 # Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md
 compare: $(STAMP)

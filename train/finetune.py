@@ -50,6 +50,9 @@ class E2EConfig:
         pose_weight: lambda, weight of ``L_pose``.
         seg_weight: weight of ``L_seg`` (``beta``, ``gamma`` of ``[loss]`` weigh the others).
         init_strategy: selection for the RANSAC-EPnP start (``B-n``).
+        init_conf_threshold: confidence a candidate needs to enter that selection. The cells
+            come from the ground-truth mask here, so the inference threshold (0.5), which
+            rejects unreliable detections, is not needed to find a start; 0 keeps every cell.
         min_cells: instances with fewer target cells are skipped.
         num_points: model points per object for the pose loss.
         loss_cap: per-instance pose loss cap, in diameters.
@@ -59,6 +62,7 @@ class E2EConfig:
     pose_weight: float = 1.0
     seg_weight: float = 1.0
     init_strategy: str = "B-10"
+    init_conf_threshold: float = 0.0
     min_cells: int = 4
     num_points: int = 128
     loss_cap: float = 1.0
@@ -99,7 +103,7 @@ class PoseTerm:
         """``{"loss_pose": L_pose, "pose_used": instances used, "pose_seen": instances seen}``."""
         instances, starts, cameras, truths = [], [], [], []
         seen = 0
-        fusion = FusionConfig()
+        fusion = FusionConfig(conf_threshold=self.config.init_conf_threshold)
         for b, j in (batch.inst_class > 0).nonzero().tolist():
             k = int(batch.inst_class[b, j])
             cells = (batch.instance[b].flatten() == j).nonzero().flatten()

@@ -457,3 +457,11 @@ def test_atomic_writes_leave_no_partial_file(tmp_path):
     (tmp_path / ".a.json.tmp-123-abc").write_bytes(b"partial")
     assert remove_temp_files(tmp_path) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_object_names_survive_a_models_round_trip(tmp_path, objects):
+    from e2e_segpose.data.bop import read_models, write_models
+
+    write_models(objects[:2], tmp_path / "models")
+    assert [o.name for o in read_models(tmp_path / "models")] == [o.name for o in objects[:2]]
+    assert [o.name for o in read_models(tmp_path / "models", names={1: "tin"})] == ["tin", objects[1].name]
