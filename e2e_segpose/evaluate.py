@@ -73,10 +73,10 @@ def match_estimates(sample: Sample, estimates: Sequence[PoseEstimate], objects: 
         model = by_id.get(inst.obj_id)
         if model is None:
             continue
-        candidates = [(evaluate_instance(model, inst.R, inst.t, sample.K, e.R, e.t), e) for e in unused if e.obj_id == inst.obj_id]
+        candidates = [(evaluate_instance(model, inst.R, inst.t, sample.K, e.R, e.t), i) for i, e in enumerate(unused) if e.obj_id == inst.obj_id]
         if candidates:
             best, chosen = min(candidates, key=lambda pair: pair[0].add_m)
-            unused.remove(chosen)
+            del unused[chosen]
             results.append(best)
         else:
             results.append(evaluate_instance(model, inst.R, inst.t, sample.K))

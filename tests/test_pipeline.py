@@ -86,12 +86,15 @@ def test_estimates_are_matched_to_the_right_instances(tiny_root):
     # perfect estimates listed in reverse order, plus one spurious estimate of an absent object
     present = {inst.obj_id for inst in sample.instances}
     absent = next(o.obj_id for o in objects if o.obj_id not in present)
-    estimates = [PoseEstimate(i.obj_id, i.R, i.t, 1.0, 1, 8, np.arange(8)) for i in reversed(sample.instances)]
+    estimates = [PoseEstimate(i.obj_id, i.R.copy(), i.t.copy(), 1.0, 1, 8, np.arange(8)) for i in reversed(sample.instances)]
+    # a worse second estimate of the first instance's object, listed first: the better one must win
+    first = sample.instances[0]
+    estimates.insert(0, PoseEstimate(first.obj_id, first.R.copy(), first.t + 0.05, 1.0, 1, 8, np.arange(8)))
     estimates.append(PoseEstimate(absent, np.eye(3), np.array([0, 0, 1.0]), 1.0, 1, 8, np.arange(8)))
     results = match_estimates(sample, estimates, objects)
     assert [r.obj_id for r in results] == [i.obj_id for i in sample.instances]
     assert all(r.add_m == pytest.approx(0, abs=1e-12) and r.rep_px == pytest.approx(0, abs=1e-9) for r in results)
-    missed = match_estimates(sample, estimates[:1], objects)
+    missed = match_estimates(sample, estimates[1:2], objects)
     assert sum(r.detected for r in missed) == 1 and len(missed) == len(sample.instances)
 
 
