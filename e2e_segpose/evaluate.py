@@ -45,8 +45,8 @@ class StrategyResults:
 
     @property
     def fusion_ms_per_object(self) -> float:
-        """Fusion wall time per estimated pose, milliseconds."""
-        return 1000.0 * self.fusion_seconds / max(self.poses, 1)
+        """Fusion wall time per ground-truth object of the test images, milliseconds."""
+        return 1000.0 * self.fusion_seconds / max(len(self.results), 1)
 
 
 @dataclass

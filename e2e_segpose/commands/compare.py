@@ -24,6 +24,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="demo_out/compare", help="folder for the fine-tuned run and the tables")
     parser.add_argument("--results", default="docs/results.md", help="Markdown file for the table")
     parser.add_argument("--strategies", default="B-10,wpnp", help="fusion strategies (default B-10,wpnp)")
+    parser.add_argument("--conf-threshold", type=float, default=0.5, help="keypoint-confidence threshold of the fusion (authors: 0.5)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     parser.set_defaults(func=run)
 
@@ -35,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.data.bop import BopDataset
     from e2e_segpose.data.checks import SizeCheckedSamples
     from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.fusion import FusionConfig
     from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
     from e2e_segpose.train.loop import CHECKPOINT_NAME
@@ -62,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
             input_size=trained.input_size,
             strategies=strategies,
             device=device,
+            config=FusionConfig(conf_threshold=args.conf_threshold),
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]
@@ -81,7 +84,8 @@ def write_results(path, rows: list[dict], command: str, recipe_file, args: argpa
         "# Baseline vs end-to-end fine-tuning\n\n"
         f"Held-out split `{args.split}` of `{args.data}`; baseline checkpoint `{args.baseline}`, fine-tuned "
         f"with `{recipe_file.name}` into `{args.out}/finetune`. REP-5px and ADD-0.1d in % (ADD-S for symmetric "
-        "objects), averaged over objects; fusion ms per estimated pose on this machine's CPU.\n\n"
+        "objects), averaged over objects; fusion ms per ground-truth object on this machine's CPU; "
+        f"keypoint-confidence threshold {args.conf_threshold} (the authors': 0.5).\n\n"
         + table
         + f"\nProduced by:\n\n```bash\n{command}\n```\n\nwith the recipe `{recipe_file.name}`:\n\n```toml\n{recipe_file.read_text().strip()}\n```\n"
     )

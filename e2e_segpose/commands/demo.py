@@ -3,8 +3,9 @@
 1. ``DIR/data``: a synthetic training split and a held-out, heavily occluded test split;
 2. ``DIR/train``: ``SegPoseNet(backbone="tiny")`` trained with the ``demo`` recipe (or, with
    ``--pretrained CKPT``, that checkpoint of the same recipe installed there instead);
-3. ``DIR/report``: per-object tables for every fusion strategy, timings, the loss plot and
-   Fig. 3 rows for a few test images, with a ``README.md`` that ties them together.
+3. ``DIR/report``: per-object tables for every fusion strategy (with the authors' thresholds,
+   and in ``report/relaxed`` with a lower keypoint-confidence threshold), timings, the loss plot
+   and Fig. 3 rows for a few test images, with a ``README.md`` that ties them together.
 
 Every stage resumes: finished images, epochs and reports are kept, so an interrupted demo
 continues where it stopped.
@@ -28,6 +29,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--figures", type=int, default=4, help="test images drawn as Fig. 3 rows (default 4)")
     parser.add_argument("--strategies", default=DEMO_STRATEGIES, help=f"fusion strategies (default {DEMO_STRATEGIES})")
     parser.add_argument(
+        "--relaxed-conf",
+        type=float,
+        default=0.0,
+        help="also evaluate with this keypoint-confidence threshold instead of the authors' 0.5 (default 0; report/relaxed)",
+    )
+    parser.add_argument(
         "--pretrained",
         default=None,
         help="use this checkpoint of the same recipe instead of training (make demo passes the shipped one)",
@@ -44,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.data.bop import BopDataset
     from e2e_segpose.data.synth import generate_split
     from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.fusion import FusionConfig
     from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.predict import Predictor
     from e2e_segpose.train.baseline import train_baseline
@@ -75,6 +83,9 @@ def run(args: argparse.Namespace) -> int:
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
     evaluation = evaluate(trained.network, test, trained.objects, input_size=trained.input_size, strategies=strategies, device=device)
     summary = write_report(evaluation, report)
+    relaxed = FusionConfig(conf_threshold=args.relaxed_conf)
+    evaluation = evaluate(trained.network, test, trained.objects, input_size=trained.input_size, strategies=strategies, device=device, config=relaxed)
+    write_report(evaluation, report / "relaxed")
     for name in ("loss.png", "history.csv"):
         shutil.copyfile(out / "train" / name, report / name)
     figures = report / "figures"
@@ -85,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
         truth = [(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
         predictor.predict(sample.image, "B-10", figure=figures / f"test_{i:04d}_B10.png", title=f"test image {i} (B-10)", ground_truth=truth)
     write_readme(report, summary, recipe.name, args)
-    print((report / "summary.md").read_text())
+    print("authors' thresholds:\n" + (report / "summary.md").read_text())
+    print(f"keypoint-confidence threshold {args.relaxed_conf}:\n" + (report / "relaxed" / "summary.md").read_text())
     print(f"demo finished: report in {report}/README.md (tables, loss plot, figures)")
     return 0
 
@@ -98,7 +110,12 @@ def write_readme(report, summary: dict, recipe_name: str, args: argparse.Namespa
         f"Tiny SegPoseNet trained with the `{recipe_name}` recipe on {args.n_train} synthetic images of the six "
         f"embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and ADD-0.1d in % "
         "(ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
+        + "With the authors' fusion thresholds (class probability 0.3, keypoint confidence 0.5):\n\n"
         + (report / "summary.md").read_text()
+        + f"\nWith the keypoint-confidence threshold lowered to {args.relaxed_conf} (`relaxed/`): a CPU-trained network "
+        "whose confidences, trained toward exp(-tau * error), stay below 0.5 gets no B-n / HC candidate at the authors' "
+        "threshold.\n\n"
+        + (report / "relaxed" / "summary.md").read_text()
         + f"\nNetwork: {timings['network_ms_per_image_mean']:.1f} ms per image (mean, this machine).\n\n"
         "Files: `summary.csv|md` (one row per strategy), `table_<strategy>.csv|md` (per object, as the paper's "
         "Tables 1 and 4), `timings.json`, `loss.png` and `history.csv` (training), `figures/` (the paper's Fig. 3 "

@@ -16,6 +16,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    parser.add_argument("--conf-threshold", type=float, default=0.5, help="keypoint-confidence threshold of the fusion (authors: 0.5)")
     parser.set_defaults(func=run)
 
 
@@ -25,6 +26,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.data.bop import BopDataset
     from e2e_segpose.data.checks import SizeCheckedSamples
     from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.fusion import FusionConfig
     from e2e_segpose.pipeline import load_trained, select_device
 
     device = select_device(args.device)
@@ -40,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         device=device,
         seed=args.seed,
         single_instance=args.single_instance,
+        config=FusionConfig(conf_threshold=args.conf_threshold),
     )
     summary = write_report(evaluation, args.out)
     print((Path(args.out) / "summary.md").read_text())
