@@ -33,9 +33,13 @@ PRETRAINED ?= train/pretrained/demo.pt
 demo: $(STAMP)
 	$(BIN)/segpose demo --out $(DEMO_OUT) $(if $(wildcard $(PRETRAINED)),--pretrained $(PRETRAINED))
 
-# Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md
+# Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md.
+# The CPU-trained demo network's confidences stay below the authors' 0.5 threshold, hence 0 here.
+COMPARE_CONF ?= 0.0
+
 compare: $(STAMP)
-	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data --out $(DEMO_OUT)/compare
+	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data \
+		--out $(DEMO_OUT)/compare --conf-threshold $(COMPARE_CONF)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
