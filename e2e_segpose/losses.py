@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from e2e_segpose.geometry import project, transform_points
 from e2e_segpose.model.output import SegPoseOutput, cell_centres
 
 __all__ = [
@@ -44,6 +45,7 @@ __all__ = [
     "position_loss",
     "confidence_loss",
     "pose_loss",
+    "reprojection_pose_loss",
 ]
 
 DEFAULT_TAU = 2.0
@@ -302,6 +304,26 @@ def _check_regression(
 # end-to-end pose loss
 
 
+_MIN_DEPTH = 1e-3
+"""Metres; estimated points are clamped to this depth before projection (finite loss and gradient)."""
+
+
+def _pose_points(R, t, R_gt, t_gt, points) -> tuple[torch.Tensor, torch.Tensor]:
+    """Model points ``(I, P, 3)`` under the estimated and the ground-truth poses (shapes checked)."""
+    if R.shape[-2:] != (3, 3) or R.shape != R_gt.shape or t.shape != t_gt.shape or t.shape != R.shape[:-1]:
+        raise ValueError(f"R, R_gt must be (I, 3, 3) and t, t_gt (I, 3); got {tuple(R.shape)}, {tuple(R_gt.shape)}, {tuple(t.shape)}, {tuple(t_gt.shape)}")
+    if points.ndim != 3 or points.shape[0] != R.shape[0] or points.shape[2] != 3:
+        raise ValueError(f"points must be (I, P, 3) with I = {R.shape[0]}, got {tuple(points.shape)}")
+    return transform_points(R, t, points), transform_points(R_gt, t_gt, points)
+
+
+def _mean_distance(estimated: torch.Tensor, truth: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """``(I,)`` mean distance of corresponding points, or to the nearest point where ``symmetric``."""
+    paired = (estimated - truth).norm(dim=-1).mean(-1)
+    nearest = torch.cdist(estimated, truth).min(dim=-1).values.mean(-1)
+    return torch.where(symmetric, nearest, paired)
+
+
 def pose_loss(
     R: torch.Tensor,
     t: torch.Tensor,
@@ -330,12 +352,38 @@ def pose_loss(
     Returns:
         ``(I,)`` losses.
     """
-    if R.shape[-2:] != (3, 3) or R.shape != R_gt.shape or t.shape != t_gt.shape or t.shape != R.shape[:-1]:
-        raise ValueError(f"R, R_gt must be (I, 3, 3) and t, t_gt (I, 3); got {tuple(R.shape)}, {tuple(R_gt.shape)}, {tuple(t.shape)}, {tuple(t_gt.shape)}")
-    if points.ndim != 3 or points.shape[0] != R.shape[0] or points.shape[2] != 3:
-        raise ValueError(f"points must be (I, P, 3) with I = {R.shape[0]}, got {tuple(points.shape)}")
-    estimated = points @ R.transpose(-1, -2) + t[:, None, :]
-    truth = points @ R_gt.transpose(-1, -2) + t_gt[:, None, :]
-    add = (estimated - truth).norm(dim=-1).mean(-1)
-    adds = torch.cdist(estimated, truth).min(dim=-1).values.mean(-1)
-    return (torch.where(symmetric, adds, add) / diameter).clamp(max=cap)
+    estimated, truth = _pose_points(R, t, R_gt, t_gt, points)
+    return (_mean_distance(estimated, truth, symmetric) / diameter).clamp(max=cap)
+
+
+def reprojection_pose_loss(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    points: torch.Tensor,
+    K: torch.Tensor,
+    symmetric: torch.Tensor,
+    scale_px: float = 10.0,
+    cap: float = 10.0,
+) -> torch.Tensor:
+    """Per-instance reprojection loss: REP (symmetric REP for symmetric objects) in units of ``scale_px``, capped.
+
+    ``REP = mean_p ||proj(K, R p + t) - proj(K, R_gt p + t_gt)||`` (Brachmann et al. 2016), in
+    pixels of ``K``'s image. Unlike ADD it barely depends on the depth error, so it still gives
+    a gradient when a weak network's poses are far off in depth.
+
+    Args:
+        R, R_gt, t, t_gt, points, symmetric: as :func:`pose_loss`.
+        K: ``(I, 3, 3)`` cameras.
+        scale_px: pixels per loss unit.
+        cap: largest loss value, in units of ``scale_px``.
+
+    Returns:
+        ``(I,)`` losses.
+    """
+    if K.shape != R.shape:
+        raise ValueError(f"K must be (I, 3, 3) like R, got {tuple(K.shape)}")
+    estimated, truth = _pose_points(R, t, R_gt, t_gt, points)
+    in_front = torch.cat([estimated[..., :2], estimated[..., 2:].clamp_min(_MIN_DEPTH)], dim=-1)  # no division by ~0
+    return (_mean_distance(project(in_front, K), project(truth, K), symmetric) / scale_px).clamp(max=cap)

@@ -29,7 +29,7 @@ import torch
 
 from e2e_segpose.data.bop import BopDataset
 from e2e_segpose.fusion import FusionConfig, ransac_epnp, select_correspondences
-from e2e_segpose.losses import pose_loss
+from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.pipeline import match_objects, select_device
@@ -55,7 +55,10 @@ class E2EConfig:
             rejects unreliable detections, is not needed to find a start; 0 keeps every cell.
         min_cells: instances with fewer target cells are skipped.
         num_points: model points per object for the pose loss.
-        loss_cap: per-instance pose loss cap, in diameters.
+        pose_loss: ``"add"`` (:func:`~e2e_segpose.losses.pose_loss`: ADD / ADD-S over the
+            diameter) or ``"reprojection"`` (:func:`~e2e_segpose.losses.reprojection_pose_loss`:
+            REP in units of 10 px, which still gives gradient when poses are far off in depth).
+        loss_cap: per-instance pose loss cap (diameters for ``add``, 10 px for ``reprojection``).
         max_iters: Levenberg-Marquardt iterations of the weighted PnP.
     """
 
@@ -65,6 +68,7 @@ class E2EConfig:
     init_conf_threshold: float = 0.0
     min_cells: int = 4
     num_points: int = 128
+    pose_loss: str = "add"
     loss_cap: float = 1.0
     max_iters: int = 30
 
@@ -77,7 +81,10 @@ def load_e2e_recipe(name_or_path: str | Path) -> tuple[Recipe, E2EConfig]:
     bad = set(table) - allowed
     if bad:
         raise ValueError(f"recipe {recipe.name!r}: unknown key(s) {sorted(bad)} in [e2e]; allowed {sorted(allowed)}")
-    return recipe, E2EConfig(**table)
+    config = E2EConfig(**table)
+    if config.pose_loss not in ("add", "reprojection"):
+        raise ValueError(f"recipe {recipe.name!r}: [e2e] pose_loss must be 'add' or 'reprojection', got {config.pose_loss!r}")
+    return recipe, config
 
 
 class PoseTerm:
@@ -134,18 +141,15 @@ class PoseTerm:
         b_idx = torch.tensor([b for b, _, _ in truths], device=device)
         j_idx = torch.tensor([j for _, j, _ in truths], device=device)
         classes = torch.tensor([k - 1 for _, _, k in truths])
-        losses = pose_loss(
-            result.R,
-            result.t,
-            batch.inst_R[b_idx, j_idx].to(result.R),
-            batch.inst_t[b_idx, j_idx].to(result.R),
-            self.points[classes].to(result.R),
-            self.diameter[classes].to(result.R),
-            self.symmetric[classes].to(device),
-            cap=self.config.loss_cap,
-        )
+        truth = (batch.inst_R[b_idx, j_idx].to(result.R), batch.inst_t[b_idx, j_idx].to(result.R))
+        points, symmetric = self.points[classes].to(result.R), self.symmetric[classes].to(device)
+        if self.config.pose_loss == "reprojection":
+            K = torch.stack(cameras).to(result.R)
+            losses = reprojection_pose_loss(result.R, result.t, *truth, points, K, symmetric, cap=self.config.loss_cap)
+        else:
+            losses = pose_loss(result.R, result.t, *truth, points, self.diameter[classes].to(result.R), symmetric, cap=self.config.loss_cap)
         used = result.converged
-        mean = (losses * used).sum() / used.sum().clamp_min(1)
+        mean = torch.where(used, losses, 0.0).sum() / used.sum().clamp_min(1)
         return {"loss_pose": mean.to(output.kp_offsets.dtype) + zero, "pose_used": used.sum().float(), "pose_seen": torch.tensor(float(seen))}
 
 

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]
-    command = "segpose " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["compare"] else "segpose compare"
+    command = "segpose compare " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["compare"] else "segpose compare"
     write_results(Path(args.results), rows, command, recipe_path(args.recipe), args)
     print(Path(args.results).read_text())
     return 0

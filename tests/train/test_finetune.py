@@ -41,7 +41,8 @@ def _regression_weight(model: SegPoseNet) -> torch.Tensor:
     return next(p for name, p in model.reg_stream.out.named_parameters() if name.endswith("weight"))
 
 
-def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(tiny_batch):
+@pytest.mark.parametrize("kind", ["add", "reprojection"])
+def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(tiny_batch, kind):
     objects, batch = tiny_batch
     torch.manual_seed(0)
     model = SegPoseNet(len(objects), backbone="tiny")
@@ -53,8 +54,8 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
         criterion(model(batch.images), batch.cls, batch.kp2d).total.backward()
         opt.step()
 
-    term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2))
-    opt = torch.optim.SGD(model.parameters(), lr=1e-4)
+    term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=1.0 if kind == "add" else 10.0))
+    opt = torch.optim.SGD(model.parameters(), lr=1e-4 if kind == "add" else 5e-4)
     losses = []
     for step in range(8):
         opt.zero_grad()
@@ -79,3 +80,21 @@ def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):
     bad.write_text("[e2e]\npose_wieght = 1.0\n")
     with pytest.raises(ValueError, match="pose_wieght"):
         load_e2e_recipe(bad)
+
+
+def test_reprojection_pose_loss_by_hand():
+    from e2e_segpose.losses import reprojection_pose_loss
+
+    points = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]], dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)[None]
+    K = torch.tensor([[[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]], dtype=torch.float64)
+    t_gt = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    # a lateral shift of 1 cm at 1 m is 5 px for both points: 0.5 units of 10 px
+    shifted = t_gt + torch.tensor([[0.01, 0.0, 0.0]], dtype=torch.float64)
+    assert float(reprojection_pose_loss(eye, shifted, eye, t_gt, points, K, torch.tensor([False]))) == pytest.approx(0.5)
+    # a depth error moves the projections much less than ADD would say: 0 px for the centre point
+    deeper = t_gt + torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    loss = float(reprojection_pose_loss(eye, deeper, eye, t_gt, points, K, torch.tensor([False])))
+    assert loss == pytest.approx((0 + (50 - 25)) / 2 / 10)
+    behind = t_gt - torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
+    assert torch.isfinite(reprojection_pose_loss(eye, behind, eye, t_gt, points, K, torch.tensor([False]))).all()
