@@ -50,6 +50,8 @@ class Predictor:
         recipe = meta.get("recipe") or {}
         camera = (meta.get("extra") or {}).get("camera")
         if K is None:
+            if image_size is not None:
+                raise ValueError("image_size is only used with K; without K the checkpoint's camera and its size are used")
             if camera is None:
                 raise ValueError(f"{path} stores no camera: pass one (--camera fx,fy,cx,cy)")
             K, image_size = np.asarray(camera["K"], dtype=np.float64), (int(camera["width"]), int(camera["height"]))

@@ -136,6 +136,7 @@ def refine_estimates(
                 R=result.R[i].numpy().copy(),
                 t=result.t[i].numpy().copy(),
                 num_correspondences=inst.num_cells * inst.keypoints.shape[1],
+                inliers=np.arange(inst.num_cells * inst.keypoints.shape[1]),  # all weighted, none rejected
             )
         refined.append(estimate)
     return refined

@@ -26,7 +26,7 @@ from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
-__all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights"]
+__all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights", "first_camera"]
 
 
 def step_decay(optim: OptimConfig) -> Callable[[int], float]:
@@ -139,12 +139,12 @@ def train_baseline(
         terms = criterion(model(batch.images), batch.cls, batch.kp2d)
         return {"loss": terms.total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf}
 
-    extra = {"class_weights": class_weights.tolist(), "camera": _first_camera(samples)}
+    extra = {"class_weights": class_weights.tolist(), "camera": first_camera(samples)}
     run = training_run(model, recipe, objects, out_dir, extra, title=f"train {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
 
 
-def _first_camera(samples: BopDataset) -> dict[str, object]:
+def first_camera(samples: BopDataset) -> dict[str, object]:
     """The first image's camera and size, kept so ``segpose predict`` has a default camera."""
     sample = samples[0]
     return {"K": np.asarray(sample.K, dtype=np.float64).tolist(), "width": sample.size[0], "height": sample.size[1]}

@@ -33,7 +33,7 @@ from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.pipeline import match_objects, select_device
-from e2e_segpose.train.baseline import epoch_loader, paper_loss, training_run
+from e2e_segpose.train.baseline import epoch_loader, first_camera, paper_loss, training_run
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
 from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import Recipe, load_recipe
@@ -193,6 +193,6 @@ def finetune(
         total = config.seg_weight * terms.seg + recipe.loss.beta * terms.pos + recipe.loss.gamma * terms.conf + config.pose_weight * pose["loss_pose"]
         return {"loss": total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf, **pose}
 
-    extra = {"class_weights": list(class_weights), "camera": (meta.get("extra") or {}).get("camera"), "base_checkpoint": str(checkpoint)}
+    extra = {"class_weights": list(class_weights), "camera": first_camera(samples), "base_checkpoint": str(checkpoint)}
     run = training_run(model, recipe, objects, out_dir, extra, title=f"finetune {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)

@@ -101,6 +101,8 @@ def fit(
         if not resume:
             raise ValueError(f"{run.out_dir} already holds a training run ({CHECKPOINT_NAME}); pass --resume or another --out")
         start, history = _restore(run)
+        write_history_csv(history, run.out_dir / "history.csv")  # the log matches the checkpoint
+        plot_history(history, run.out_dir / "loss.png", title=run.title)
     for epoch in range(start, run.epochs):
         torch.manual_seed(run.seed + epoch)
         lr = run.lr_at(epoch)

@@ -10,7 +10,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("checkpoint", help="checkpoint.pt written by segpose train / finetune")
     parser.add_argument("images", nargs="+", help="RGB image files")
     parser.add_argument("--out", required=True, help="folder for poses.json and the figures")
-    parser.add_argument("--strategy", default="B-10", help="fusion strategy: NF, HC, B-n (default B-10)")
+    parser.add_argument("--strategy", default="B-10", help="fusion strategy: NF, HC, B-n, wpnp (default B-10)")
     parser.add_argument("--camera", default=None, help="fx,fy,cx,cy of the images (default: the training camera)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     parser.set_defaults(func=run)

@@ -23,6 +23,8 @@ class SizeCheckedSamples(Sequence[Sample]):
     """The first ``limit`` samples of ``samples`` (all if ``None``), each checked by :func:`check_image_size`."""
 
     def __init__(self, samples: Sequence[Sample], expected: tuple[int, int], limit: int | None = None):
+        if limit is not None and limit < 0:
+            raise ValueError(f"limit (--max-images) must be >= 0, got {limit}")
         self.samples = samples
         self.expected = expected
         self.length = len(samples) if limit is None else min(limit, len(samples))
