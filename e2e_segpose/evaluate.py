@@ -25,7 +25,14 @@ from e2e_segpose.data.resize import resize_sample
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.fusion import FusionConfig, PoseEstimate, estimate_poses, parse_strategy
-from e2e_segpose.metrics import InstanceResult, evaluate_instance, results_table, write_table_csv, write_table_markdown
+from e2e_segpose.metrics import (
+    InstanceResult,
+    evaluate_instance,
+    markdown_table,
+    results_table,
+    write_table_csv,
+    write_table_markdown,
+)
 from e2e_segpose.model import SegPoseNet, SegPoseOutput
 from e2e_segpose.objects import ObjectModel
 
@@ -181,8 +188,7 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    header = "| " + " | ".join(rows[0]) + " |\n|" + "---|" * len(rows[0]) + "\n"
-    (out / "summary.md").write_text(header + "".join("| " + " | ".join(str(v) for v in row.values()) + " |\n" for row in rows))
+    (out / "summary.md").write_text(markdown_table(list(rows[0]), [list(row.values()) for row in rows]))
     timings = {
         "images": evaluation.images,
         "network_ms_per_image_mean": float(np.mean(evaluation.network_ms)),

@@ -53,6 +53,7 @@ __all__ = [
     "results_table",
     "write_table_csv",
     "write_table_markdown",
+    "markdown_table",
 ]
 
 REP_THRESHOLD_PX = 5.0
@@ -274,15 +275,12 @@ class ResultsTable:
 
     def to_markdown(self) -> str:
         """A Markdown table: symmetric objects starred, percentages with one decimal."""
-        lines = [
-            "| Object | obj_id | Instances | Detected | REP-5px (%) | ADD-0.1d (%) |",
-            "|---|---:|---:|---:|---:|---:|",
+        columns = ["Object", "obj_id", "Instances", "Detected", "REP-5px (%)", "ADD-0.1d (%)"]
+        rows = [
+            [f"{r.label}*" if r.symmetric else r.label, "" if r.obj_id is None else r.obj_id, r.instances, r.detected, f"{r.rep_5px:.1f}", f"{r.add_01d:.1f}"]
+            for r in (*self.rows, self.average)
         ]
-        for r in (*self.rows, self.average):
-            name = f"{r.label}*" if r.symmetric else r.label
-            obj = "" if r.obj_id is None else str(r.obj_id)
-            lines.append(f"| {name} | {obj} | {r.instances} | {r.detected} | {r.rep_5px:.1f} | {r.add_01d:.1f} |")
-        return "\n".join(lines) + "\n"
+        return markdown_table(columns, rows, align="l" + "r" * 5)
 
 
 def _object_row(label: str, obj_id: int, results: Sequence[InstanceResult]) -> TableRow:
@@ -340,6 +338,13 @@ def write_table_csv(table: ResultsTable, path: str | Path) -> Path:
         for row in table.records():
             writer.writerow([*row[:5], f"{row[5]:.4f}", f"{row[6]:.4f}"])
     return path
+
+
+def markdown_table(columns: Sequence[str], rows: Iterable[Sequence[object]], align: str | None = None) -> str:
+    """A Markdown table of ``rows`` under ``columns``; ``align`` holds one ``l`` or ``r`` per column."""
+    rule = ["---:" if a == "r" else "---" for a in (align or "l" * len(columns))]
+    lines = [columns, rule, *([str(v) for v in row] for row in rows)]
+    return "".join("| " + " | ".join(line) + " |\n" for line in lines)
 
 
 def write_table_markdown(table: ResultsTable, path: str | Path) -> Path:

@@ -76,9 +76,10 @@ def run(args: argparse.Namespace) -> int:
 
 def write_results(path, rows: list[dict], command: str, recipe_file, args: argparse.Namespace) -> None:
     """Write the comparison table, the command and the recipe text to ``path`` (Markdown)."""
+    from e2e_segpose.metrics import markdown_table
+
     columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "fusion ms/object", "instances"]
-    table = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
-    table += "".join("| " + " | ".join(str(row[c]) for c in columns) + " |\n" for row in rows)
+    table = markdown_table(columns, [[row[c] for c in columns] for row in rows])
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         "# Baseline vs end-to-end fine-tuning\n\n"

@@ -88,20 +88,15 @@ def test_bench_render_bare(benchmark, maker, scenes):
     _record(benchmark, SCENES)
 
 
-def test_bench_synth_images(benchmark, maker, scenes, out_dir):
-    records = benchmark.pedantic(_pipelined, args=(maker, out_dir), rounds=5, warmup_rounds=1)
+@pytest.mark.parametrize("mode", ["pipelined", "serial"])
+def test_bench_synth_images(benchmark, maker, scenes, out_dir, mode):
+    """``pipelined`` is how ``segpose synth`` runs (encoding overlaps rendering); ``serial`` one image at a time."""
+    generate = _pipelined if mode == "pipelined" else _serial
+    records = benchmark.pedantic(generate, args=(maker, out_dir), rounds=5, warmup_rounds=1)
     assert [len(r.gt) for r in records] == [5] * SCENES
     _record(benchmark, SCENES)
-    bare, gen, overhead = _alternating_overhead(maker, scenes, lambda: _pipelined(maker, out_dir))
+    bare, gen, overhead = _alternating_overhead(maker, scenes, lambda: generate(maker, out_dir))
     benchmark.extra_info.update(bare_ms_per_image=bare, synth_ms_per_image=gen, overhead=overhead)
-
-
-def test_bench_synth_images_serial(benchmark, maker, scenes, out_dir):
-    records = benchmark.pedantic(_serial, args=(maker, out_dir), rounds=5, warmup_rounds=1)
-    assert [len(r.gt) for r in records] == [5] * SCENES
-    _record(benchmark, SCENES)
-    bare, gen, overhead = _alternating_overhead(maker, scenes, lambda: _serial(maker, out_dir))
-    benchmark.extra_info.update(bare_ms_per_image=bare, synth_ms_per_image=gen, serial_overhead=overhead)
 
 
 def test_bench_synth_split(benchmark, objects, tmp_path_factory):
