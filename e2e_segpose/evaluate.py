@@ -23,7 +23,9 @@ from tqdm import tqdm
 
 from e2e_segpose.data.resize import resize_sample
 from e2e_segpose.data.sample import Sample
+from e2e_segpose.data.targets import make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
+from e2e_segpose.diagnostics import KeypointDiagnostics, write_keypoint_table
 from e2e_segpose.fusion import FusionConfig, PoseEstimate, estimate_poses, parse_strategy
 from e2e_segpose.metrics import (
     InstanceResult,
@@ -64,6 +66,7 @@ class Evaluation:
     strategies: dict[str, StrategyResults]
     network_ms: list[float] = field(default_factory=list)
     images: int = 0
+    keypoints: KeypointDiagnostics | None = None
 
 
 def _synchronise(device: torch.device) -> None:
@@ -122,7 +125,8 @@ def evaluate(
     model = model.to(device).eval()
     keypoints_3d = np.stack([o.keypoints for o in objects])
     obj_ids = [o.obj_id for o in objects]
-    evaluation = Evaluation(objects=list(objects), strategies={name: StrategyResults() for name in names})
+    diagnostics = KeypointDiagnostics(objects, input_size, (config or FusionConfig()).conf_threshold)
+    evaluation = Evaluation(objects=list(objects), strategies={name: StrategyResults() for name in names}, keypoints=diagnostics)
     for sample in tqdm(samples, desc="evaluate", dynamic_ncols=True):
         small = resize_sample(sample, *input_size)
         image = image_to_tensor(small.image)[None].to(device)
@@ -133,6 +137,7 @@ def evaluate(
             _synchronise(device)
             evaluation.network_ms.append(1000.0 * (time.perf_counter() - tic))
         output = SegPoseOutput(output.seg_logits.cpu(), output.kp_offsets.cpu(), output.conf_logits.cpu())
+        diagnostics.add(output, [make_grid_targets(small, objects)])
         for name in names:
             tic = time.perf_counter()
             estimates = estimate_poses(
@@ -164,7 +169,9 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
 
     Files: ``table_<strategy>.csv`` / ``.md`` (per-object, as the paper's Tables 1 and 4),
     ``summary.csv`` / ``summary.md`` (one row per strategy: average REP-5px, ADD-0.1d, fusion ms
-    per object) and ``timings.json`` (network ms per image, fusion ms per object).
+    per object), ``timings.json`` (network ms per image, fusion ms per object) and
+    ``keypoints.csv`` / ``.md`` (per-object keypoint errors and confidences, see
+    :mod:`e2e_segpose.diagnostics`).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -196,4 +203,7 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
         "fusion_ms_per_object": {row["strategy"]: row["fusion ms/object"] for row in rows},
     }
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
-    return {"strategies": rows, "timings": timings}
+    keypoints = evaluation.keypoints.rows() if evaluation.keypoints is not None else []
+    if keypoints:
+        write_keypoint_table(keypoints, out)
+    return {"strategies": rows, "timings": timings, "keypoints": keypoints}

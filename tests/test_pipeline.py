@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 
@@ -32,8 +33,12 @@ def trained(tiny_root, tmp_path_factory):
 def test_eval_writes_tables_for_every_strategy(trained, tiny_root, tmp_path, capsys):
     out = tmp_path / "eval"
     assert main(["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(out), "--strategies", "NF,B-10,wpnp,oracle"]) == 0
-    for name in ("summary.csv", "summary.md", "timings.json", "table_NF.csv", "table_B10.md", "table_wpnp.csv", "table_oracle.md"):
+    for name in ("summary.csv", "summary.md", "timings.json", "table_NF.csv", "table_B10.md", "table_wpnp.csv", "table_oracle.md", "keypoints.md"):
         assert (out / name).is_file(), name
+    with (out / "keypoints.csv").open() as f:
+        keypoints = {row["object"]: row for row in csv.DictReader(f)}
+    cells = sum(int(row["cells"]) for name, row in keypoints.items() if name != "average")
+    assert cells > 0 and int(keypoints["average"]["cells"]) == cells
     timings = json.loads((out / "timings.json").read_text())
     assert timings["images"] == 4 and timings["network_ms_per_image_mean"] > 0
     summary = (out / "summary.csv").read_text().splitlines()

@@ -19,14 +19,14 @@ from tqdm import tqdm
 from e2e_segpose.data.bop import BopDataset
 from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_weights
 from e2e_segpose.losses import SegPoseLoss
-from e2e_segpose.model import SegPoseNet
+from e2e_segpose.model import SegPoseNet, load_checkpoint
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.pipeline import object_records, select_device
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
-__all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights", "first_camera"]
+__all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights", "initial_weights", "first_camera"]
 
 
 def step_decay(optim: OptimConfig) -> Callable[[int], float]:
@@ -110,11 +110,17 @@ def train_baseline(
     *,
     resume: bool = False,
     device: str | None = None,
+    init: str | Path | None = None,
 ) -> list[dict[str, float]]:
     """Train a ``SegPoseNet`` on the BOP split ``data_root/<recipe.data.split>``; returns the history.
 
     Writes ``checkpoint.pt``, ``history.csv``, ``loss.png``, ``recipe.json`` and
     ``class_weights.json`` in ``out_dir`` (see :mod:`train.loop`).
+
+    ``init`` starts from the weights of another of our checkpoints (a warm start: fresh
+    optimiser and schedule, epochs counted from 1) instead of a random initialisation; its
+    architecture must be the recipe's and its objects the dataset's, in the same order. Its path
+    is kept in the checkpoint (``extra["init"]``). On ``resume`` the run's own checkpoint wins.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -131,7 +137,10 @@ def train_baseline(
     class_weights = training_class_weights(dataset, out_dir / "class_weights.json")
 
     dev = select_device(device)
-    model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone).to(dev)
+    model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone)
+    if init is not None:
+        initial_weights(model, init, objects)
+    model = model.to(dev)
     criterion = paper_loss(recipe, class_weights.to(dev))
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
@@ -140,8 +149,28 @@ def train_baseline(
         return {"loss": terms.total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf}
 
     extra = {"class_weights": class_weights.tolist(), "camera": first_camera(samples)}
+    if init is not None:
+        extra["init"] = str(init)
     run = training_run(model, recipe, objects, out_dir, extra, title=f"train {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
+
+
+def initial_weights(model: SegPoseNet, checkpoint: str | Path, objects: Sequence[ObjectModel]) -> None:
+    """Copy the weights of ``checkpoint`` into ``model`` (a warm start).
+
+    Raises:
+        FileNotFoundError: ``checkpoint`` does not exist.
+        ValueError: its architecture differs from ``model``'s, or its objects (ids, in class
+            order) from ``objects``.
+    """
+    source, meta = load_checkpoint(checkpoint)
+    if source.architecture != model.architecture:
+        raise ValueError(f"--init {checkpoint}: architecture {source.architecture} differs from the recipe's {model.architecture}")
+    theirs = [int(rec["obj_id"]) for rec in meta["objects"]]
+    ours = [o.obj_id for o in objects]
+    if theirs != ours:
+        raise ValueError(f"--init {checkpoint}: its objects {theirs} differ from the dataset's {ours}")
+    model.load_state_dict(source.state_dict())
 
 
 def first_camera(samples: BopDataset) -> dict[str, object]:

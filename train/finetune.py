@@ -107,7 +107,8 @@ class PoseTerm:
         self.symmetric = torch.tensor([o.symmetric for o in objects])
 
     def __call__(self, output: SegPoseOutput, batch: TrainingBatch) -> dict[str, torch.Tensor]:
-        """``{"loss_pose": L_pose, "pose_used": instances used, "pose_seen": instances seen}``."""
+        """``{"loss_pose": L_pose, "pose_used": instances used, "pose_seen": instances seen,
+        "pose_capped": used instances at the loss cap}`` (a capped instance gives no gradient)."""
         instances, starts, cameras, truths = [], [], [], []
         seen = 0
         fusion = FusionConfig(conf_threshold=self.config.init_conf_threshold)
@@ -128,7 +129,7 @@ class PoseTerm:
             truths.append((b, j, k))
         zero = output.kp_offsets.sum() * 0.0
         if not instances:
-            return {"loss_pose": zero, "pose_used": torch.tensor(0.0), "pose_seen": torch.tensor(float(seen))}
+            return {"loss_pose": zero, "pose_used": torch.tensor(0.0), "pose_seen": torch.tensor(float(seen)), "pose_capped": torch.tensor(0.0)}
         device = output.kp_offsets.device
         result = refine_poses(
             instances,
@@ -150,7 +151,13 @@ class PoseTerm:
             losses = pose_loss(result.R, result.t, *truth, points, self.diameter[classes].to(result.R), symmetric, cap=self.config.loss_cap)
         used = result.converged
         mean = torch.where(used, losses, 0.0).sum() / used.sum().clamp_min(1)
-        return {"loss_pose": mean.to(output.kp_offsets.dtype) + zero, "pose_used": used.sum().float(), "pose_seen": torch.tensor(float(seen))}
+        capped = (used & (losses.detach() >= self.config.loss_cap)).sum().float()
+        return {
+            "loss_pose": mean.to(output.kp_offsets.dtype) + zero,
+            "pose_used": used.sum().float(),
+            "pose_seen": torch.tensor(float(seen)),
+            "pose_capped": capped,
+        }
 
 
 def finetune(

@@ -67,9 +67,13 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
             n = model.num_keypoints
             assert grad[:n].abs().sum() > 0, "no gradient reached the confidence outputs"
             assert grad[n:].abs().sum() > 0, "no gradient reached the keypoint outputs"
+        assert 0 <= pose["pose_capped"] <= pose["pose_used"]
         losses.append(float(pose["loss_pose"].detach()))
         opt.step()
     assert losses[-1] < 0.8 * losses[0], losses
+    # a cap below every loss: all used instances are capped, so the pose term gives no gradient
+    capped = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=1e-9))(model(batch.images), batch)
+    assert capped["pose_capped"] == capped["pose_used"] > 0
 
 
 def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):

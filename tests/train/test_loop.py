@@ -83,3 +83,32 @@ def test_images_of_another_size_than_the_recipe_are_refused(tiny_root, tiny_reci
     recipe = replace(recipe, data=replace(recipe.data, image_width=160))
     with pytest.raises(ValueError, match="128x96.*160x96"):
         train_baseline(recipe, tiny_root, tmp_path / "run")
+
+
+def test_warm_start_copies_the_weights_and_refuses_other_networks(tiny_root, tiny_recipe, tmp_path):
+    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.model import SegPoseNet, save_checkpoint
+    from e2e_segpose.train.baseline import initial_weights
+
+    first = tmp_path / "first" / "checkpoint.pt"
+    train_baseline(tiny_recipe(epochs=1), tiny_root, first.parent)
+    source, meta = load_checkpoint(first)
+    objects = BopDataset(tiny_root, "train").objects
+
+    model = SegPoseNet(len(objects), backbone="tiny")
+    initial_weights(model, first, objects)
+    for (name, x), y in zip(model.state_dict().items(), source.state_dict().values()):
+        torch.testing.assert_close(x, y, msg=name)
+
+    history = train_baseline(tiny_recipe(epochs=1), tiny_root, tmp_path / "warm", init=first)
+    _, warm_meta = load_checkpoint(tmp_path / "warm" / "checkpoint.pt")
+    assert warm_meta["extra"]["init"] == str(first) and len(history) == 1
+    assert history[0]["loss"] < meta["extra"]["history"][0]["loss"]  # starts where the first run ended
+
+    other = save_checkpoint(tmp_path / "other.pt", SegPoseNet(len(objects), num_keypoints=4, backbone="tiny"), recipe={}, objects=meta["objects"])
+    with pytest.raises(ValueError, match="architecture"):
+        initial_weights(model, other, objects)
+    with pytest.raises(ValueError, match="objects"):
+        initial_weights(model, first, objects[::-1])
+    with pytest.raises(FileNotFoundError):
+        initial_weights(model, tmp_path / "missing.pt", objects)
