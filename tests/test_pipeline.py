@@ -109,3 +109,25 @@ def test_match_objects_orders_by_checkpoint_and_overrides_symmetry(objects):
     assert [o.obj_id for o in chosen] == [5, 1] and chosen[0].symmetric and not chosen[1].symmetric
     with pytest.raises(ValueError, match="9 \\(ghost\\)"):
         match_objects([{"obj_id": 9, "name": "ghost"}], objects)
+
+
+def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained, tiny_root, tmp_path, capsys):
+    recipe = tmp_path / "e2e_tiny.toml"
+    recipe.write_text(
+        'name = "e2e_tiny"\n[model]\nbackbone = "tiny"\n'
+        "[data]\nimage_width = 128\nimage_height = 96\ninput_width = 128\ninput_height = 96\n"
+        '[optim]\nepochs = 1\nbatch_size = 2\noptimizer = "adam"\nlr = 1e-5\n'
+        "[e2e]\nmin_cells = 2\nloss_cap = 1e-9\n"  # every used instance capped: pose_capped == pose_used
+    )
+    results = tmp_path / "results.md"
+    args = ["compare", "--baseline", str(trained), "--recipe", str(recipe), "--data", str(tiny_root), "--split", "train"]
+    assert main(args + ["--out", str(tmp_path / "cmp"), "--results", str(results), "--conf-threshold", "0"]) == 0
+    text = results.read_text()
+    for label in ("| baseline | B-10 |", "| baseline | wpnp |", "| fine-tuned | B-10 |", "| fine-tuned | wpnp |"):
+        assert label in text, label
+    assert "| model | kp err px |" in text and (tmp_path / "cmp" / "eval_fine-tuned" / "keypoints.md").is_file()
+    with (tmp_path / "cmp" / "finetune" / "history.csv").open() as f:
+        (log,) = list(csv.DictReader(f))
+    assert float(log["pose_capped"]) == float(log["pose_used"])
+    assert "| epoch | loss_pose | pose_seen | pose_used | pose_capped |" in text
+    assert 'name = "e2e_tiny"' in text

@@ -49,12 +49,12 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.baseline).is_file():
         raise FileNotFoundError(f"baseline checkpoint not found: {args.baseline} (run `make demo` first, or pass --baseline)")
     finetuned = out / "finetune" / CHECKPOINT_NAME
-    finetune(args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device)
+    history = finetune(args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device)
 
     device = select_device(args.device)
     dataset = BopDataset(args.data, args.split)
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
-    rows = []
+    rows, keypoints = [], []
     for label, checkpoint in (("baseline", Path(args.baseline)), ("fine-tuned", finetuned)):
         trained = load_trained(checkpoint, dataset.objects, device=str(device))
         evaluation = evaluate(
@@ -68,18 +68,29 @@ def run(args: argparse.Namespace) -> int:
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]
+        keypoints.append(dict(model=label, **summary["keypoints"][-1]))
     command = "segpose compare " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["compare"] else "segpose compare"
-    write_results(Path(args.results), rows, command, recipe_path(args.recipe), args)
+    write_results(Path(args.results), rows, keypoints, history, command, recipe_path(args.recipe), args)
     print(Path(args.results).read_text())
     return 0
 
 
-def write_results(path, rows: list[dict], command: str, recipe_file, args: argparse.Namespace) -> None:
-    """Write the comparison table, the command and the recipe text to ``path`` (Markdown)."""
+def write_results(
+    path, rows: list[dict], keypoints: list[dict], history: list[dict], command: str, recipe_file, args: argparse.Namespace
+) -> None:
+    """Write the comparison table, what explains it and the command and recipe to ``path`` (Markdown).
+
+    ``keypoints``: per model, the ``average`` row of its keypoint diagnostics; ``history``: the
+    fine-tuning log, one dict per epoch.
+    """
     from e2e_segpose.metrics import markdown_table
 
     columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "fusion ms/object", "instances"]
     table = markdown_table(columns, [[row[c] for c in columns] for row in rows])
+    kp_columns = ["model", "kp err px", "kp err px median", "cell-centre err px", "<=5px", "<=10px", "conf mean"]
+    kp_table = markdown_table(kp_columns, [[_rounded(row[c]) for c in kp_columns] for row in keypoints])
+    log_columns = [c for c in ("epoch", "loss_pose", "pose_seen", "pose_used", "pose_capped", "loss_pos", "loss_conf") if c in history[0]]
+    log_table = markdown_table(log_columns, [[_rounded(row[c]) for c in log_columns] for row in history])
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         "# Baseline vs end-to-end fine-tuning\n\n"
@@ -88,5 +99,19 @@ def write_results(path, rows: list[dict], command: str, recipe_file, args: argpa
         "objects), averaged over objects; fusion ms per ground-truth object on this machine's CPU; "
         f"keypoint-confidence threshold {args.conf_threshold} (the authors': 0.5).\n\n"
         + table
+        + "\nKeypoints of the held-out foreground cells, averaged over objects (`OUT/eval_*/keypoints.md` has them per "
+        "object): error of the predicted 2D keypoints in input pixels, the same error for keypoints left at their "
+        "cell centres, the fractions within 5 and 10 px, and the mean confidence.\n\n"
+        + kp_table
+        + "\nFine-tuning log (`OUT/finetune/history.csv`), per-batch means: pose loss, ground-truth instances seen, "
+        "used (a RANSAC start and a converged weighted PnP) and capped (pose loss at `loss_cap`, hence no gradient).\n\n"
+        + log_table
         + f"\nProduced by:\n\n```bash\n{command}\n```\n\nwith the recipe `{recipe_file.name}`:\n\n```toml\n{recipe_file.read_text().strip()}\n```\n"
     )
+
+
+def _rounded(value: object) -> object:
+    """Numbers as they read in a table: 3 decimals below 1, else 2 (ints unchanged)."""
+    if isinstance(value, float):
+        return round(value, 3 if abs(value) < 1.0 else 2)
+    return value
