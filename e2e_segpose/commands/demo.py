@@ -25,6 +25,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--n-train", type=int, default=1000, help="training images (default 1000)")
     parser.add_argument("--n-test", type=int, default=60, help="held-out test images (default 60)")
     parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
+    parser.add_argument(
+        "--rotations",
+        choices=("uniform", "upright"),
+        default="upright",
+        help="object orientations of the synthetic images (default upright tabletop views; uniform: the paper's SO(3))",
+    )
     parser.add_argument("--workers", type=int, default=2, help="processes for the synthesis (default 2)")
     parser.add_argument("--figures", type=int, default=4, help="test images drawn as Fig. 3 rows (default 4)")
     parser.add_argument("--strategies", default=DEMO_STRATEGIES, help=f"fusion strategies (default {DEMO_STRATEGIES})")
@@ -60,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
-    size = dict(width=recipe.data.image_width, height=recipe.data.image_height)
+    size = dict(width=recipe.data.image_width, height=recipe.data.image_height, rotations=args.rotations)
     data = out / "data"
     print(f"[1/3] synthetic data in {data}")
     generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)

@@ -21,6 +21,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None, help="split folder name (default: train, or test with --heldout)")
     p.add_argument("--heldout", action="store_true", help="held-out test split: heavy occlusion, split 'test'")
     p.add_argument("--occlusion", choices=("normal", "heavy"), default=None, help="occlusion profile (default normal)")
+    p.add_argument(
+        "--rotations",
+        choices=("uniform", "upright"),
+        default="uniform",
+        help="object orientations: uniform on SO(3) (default, the paper) or upright tabletop views",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     p.add_argument("--models", default=None, help="BOP models/ folder to render instead of the embedded objects")
@@ -63,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         backgrounds=args.backgrounds,
         occlusion=occlusion,
         allow_repeats=args.allow_repeats,
+        rotations=args.rotations,
         image_format=args.image_format,
         workers=args.workers,
         progress=not args.quiet,

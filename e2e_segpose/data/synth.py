@@ -12,7 +12,9 @@ Scene sampling, per image:
 - the first object's box centre goes to a uniform random image location (5% margin), and
   each later one either anywhere too or, with probability ``attach``, next to a random earlier
   object, at an image distance of ``offset`` times the sum of their projected radii (below 1
-  they overlap); depths are uniform, rotations uniform on SO(3); a position whose bounding
+  they overlap); depths are uniform, rotations uniform on SO(3) (``rotations="uniform"``, the
+  paper's random orientations) or tabletop views (``"upright"``, :func:`upright_rotation`); a
+  position whose bounding
   sphere (half the diameter) would cut an earlier object's is redrawn (up to 25 times, then
   kept), so objects overlap in the image but rarely interpenetrate;
 - ``occlusion="normal"``: ``attach`` 0.6, ``offset`` 0.5 to 1.3, depth 0.5 to 1.2 m (with
@@ -77,6 +79,8 @@ __all__ = [
     "default_intrinsics",
     "OCCLUSION_PROFILES",
     "OcclusionProfile",
+    "ROTATION_SAMPLERS",
+    "upright_rotation",
     "SceneSpec",
     "SynthSettings",
     "SynthImage",
@@ -145,6 +149,40 @@ def sample_lighting(rng: np.random.Generator) -> Lighting:
     )
 
 
+UPRIGHT_ELEVATION_DEG = (5.0, 80.0)
+"""Range of the camera's elevation above the object's xy plane in :func:`upright_rotation`."""
+
+UPRIGHT_ROLL_DEG = 15.0
+"""Largest in-plane tilt of the object's z axis away from the image's up direction."""
+
+
+def upright_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Object-to-camera rotation ``(3, 3)`` of a tabletop view (LINEMOD-like viewpoints).
+
+    The object stands on its xy plane (z up, as the embedded objects and most BOP models); the
+    camera looks at it from azimuth uniform in [0, 360) degrees and elevation uniform in
+    :data:`UPRIGHT_ELEVATION_DEG`, with the object's z axis pointing up in the image up to a roll
+    uniform in +-:data:`UPRIGHT_ROLL_DEG`. With roll 0 the object's z axis is
+    ``(0, -cos(elevation), -sin(elevation))`` in camera coordinates.
+    """
+    azimuth = rng.uniform(0.0, 2.0 * np.pi)
+    elevation = np.deg2rad(rng.uniform(*UPRIGHT_ELEVATION_DEG))
+    roll = np.deg2rad(rng.uniform(-UPRIGHT_ROLL_DEG, UPRIGHT_ROLL_DEG))
+    towards_camera = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    z_cam = -towards_camera  # the optical axis, in object coordinates
+    up = np.array([0.0, 0.0, 1.0])
+    y_cam = -(up - up.dot(z_cam) * z_cam)
+    y_cam /= np.linalg.norm(y_cam)
+    x_cam = np.cross(y_cam, z_cam)
+    view = np.stack([x_cam, y_cam, z_cam])  # rows: camera axes in object coordinates
+    c, s = np.cos(roll), np.sin(roll)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ view
+
+
+ROTATION_SAMPLERS = {"uniform": random_rotation, "upright": upright_rotation}
+"""``rotations=`` of the scene sampling: uniform on SO(3) (the paper) or tabletop views."""
+
+
 def _box_centre(model: ObjectModel) -> np.ndarray:
     """Centre ``(3,)`` of the model's bounding box, object frame."""
     v = model.mesh.vertices
@@ -162,6 +200,7 @@ def sample_scene(
     max_objects: int = 8,
     occlusion: str = "normal",
     allow_repeats: bool = False,
+    rotations: str = "uniform",
 ) -> SceneSpec:
     """Draw objects, poses and lighting for one image (see the module docstring).
 
@@ -169,6 +208,8 @@ def sample_scene(
     """
     if occlusion not in OCCLUSION_PROFILES:
         raise ValueError(f"occlusion must be one of {sorted(OCCLUSION_PROFILES)}, got {occlusion!r}")
+    if rotations not in ROTATION_SAMPLERS:
+        raise ValueError(f"rotations must be one of {sorted(ROTATION_SAMPLERS)}, got {rotations!r}")
     if not objects:
         raise ValueError("objects must not be empty")
     if not 1 <= min_objects <= max_objects:
@@ -200,7 +241,7 @@ def sample_scene(
             position = z * (K_inv @ np.array([uv[0], uv[1], 1.0]))
             if all(np.linalg.norm(position - c) >= radius + r for _, c, r in placed):
                 break
-        R = random_rotation(rng)
+        R = ROTATION_SAMPLERS[rotations](rng)
         placed.append((uv, position, radius))
         out.append((model, R, position - R @ _box_centre(model)))
     return SceneSpec(out, sample_lighting(rng))
@@ -219,6 +260,7 @@ class SynthSettings:
     max_objects: int = 8
     occlusion: str = "normal"
     allow_repeats: bool = False
+    rotations: str = "uniform"
     backgrounds: str | None = None
     image_format: str = "jpg"
     images_per_scene: int = 1000
@@ -236,6 +278,8 @@ class SynthSettings:
             raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
         if self.occlusion not in OCCLUSION_PROFILES:
             raise ValueError(f"occlusion must be one of {sorted(OCCLUSION_PROFILES)}, got {self.occlusion!r}")
+        if self.rotations not in ROTATION_SAMPLERS:
+            raise ValueError(f"rotations must be one of {sorted(ROTATION_SAMPLERS)}, got {self.rotations!r}")
         if self.image_format not in ("jpg", "png"):
             raise ValueError(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
         if self.images_per_scene < 1:
@@ -316,6 +360,7 @@ class ImageMaker:
         return sample_scene(
             rng, self.objects, s.camera, s.width, s.height,
             min_objects=s.min_objects, max_objects=s.max_objects, occlusion=s.occlusion, allow_repeats=s.allow_repeats,
+            rotations=s.rotations,
         )  # fmt: skip
 
     def _render(self, index: int) -> _Rendered:
@@ -537,6 +582,7 @@ def generate_split(
     backgrounds: str | Path | None = None,
     occlusion: str = "normal",
     allow_repeats: bool = False,
+    rotations: str = "uniform",
     image_format: str = "jpg",
     images_per_scene: int = 1000,
     workers: int = 1,
@@ -558,6 +604,8 @@ def generate_split(
         backgrounds: folder of background images (default: procedural backgrounds).
         occlusion: ``"normal"`` or ``"heavy"`` (see :data:`OCCLUSION_PROFILES`).
         allow_repeats: allow several instances of one object per image.
+        rotations: ``"uniform"`` on SO(3) (the paper) or ``"upright"`` tabletop views
+            (:func:`upright_rotation`).
         image_format: ``"jpg"`` (quality 95, as BOP's PBR splits) or ``"png"``.
         images_per_scene: images per BOP scene folder.
         workers: processes generating images in parallel (results do not depend on it).
@@ -584,7 +632,7 @@ def generate_split(
         split=split, seed=int(seed), width=int(width), height=int(height),
         K=None if K is None else tuple(np.asarray(K, dtype=np.float64).reshape(-1)),
         min_objects=int(min_objects), max_objects=int(max_objects), occlusion=occlusion,
-        allow_repeats=bool(allow_repeats), image_format=image_format, images_per_scene=int(images_per_scene),
+        allow_repeats=bool(allow_repeats), rotations=rotations, image_format=image_format, images_per_scene=int(images_per_scene),
         backgrounds=None if backgrounds is None else str(Path(backgrounds).resolve()),
     )  # fmt: skip
     background_source(settings.backgrounds)  # fail now, in this process, on a bad folder

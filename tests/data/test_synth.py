@@ -211,6 +211,32 @@ def test_sample_scene_ranges(objects):
         assert 3 <= len(ids) <= 6 and len(set(ids)) == len(ids)
 
 
+def test_upright_rotations_are_tabletop_views(objects):
+    from e2e_segpose.data.synth import UPRIGHT_ELEVATION_DEG, UPRIGHT_ROLL_DEG, upright_rotation
+
+    rng = np.random.default_rng(0)
+    R = np.stack([upright_rotation(rng) for _ in range(2000)])
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    up = R[:, :, 2]  # the object's z axis in camera coordinates: up in the image, tilted towards the camera
+    elevation = np.degrees(np.arcsin(-up[:, 2]))
+    roll = np.degrees(np.arctan2(up[:, 0], -up[:, 1]))
+    lo, hi = UPRIGHT_ELEVATION_DEG
+    assert lo <= elevation.min() < lo + 1 and hi - 1 < elevation.max() <= hi
+    assert -UPRIGHT_ROLL_DEG <= roll.min() < -UPRIGHT_ROLL_DEG + 1 and UPRIGHT_ROLL_DEG - 1 < roll.max() <= UPRIGHT_ROLL_DEG
+    # azimuth uniform: the object's x axis, seen from the camera, turns all the way round
+    azimuth = np.degrees(np.arctan2(R[:, 2, 1], R[:, 2, 0]))  # direction of the optical axis in the xy plane
+    assert np.histogram(azimuth, bins=8, range=(-180, 180))[0].min() > 2000 / 8 * 0.7
+
+    spec = sample_scene(np.random.default_rng(1), objects, synth.DEFAULT_K, 640, 480, rotations="upright")
+    for _, R_obj, _ in spec.objects_and_poses:
+        assert R_obj[1, 2] < 0  # every object stands up in the image
+    with pytest.raises(ValueError, match="rotations"):
+        sample_scene(np.random.default_rng(1), objects, synth.DEFAULT_K, 640, 480, rotations="sideways")
+    with pytest.raises(ValueError, match="rotations"):
+        SynthSettings(rotations="sideways")
+
+
 def test_unreadable_background_image_is_named(tmp_path, capsys):
     backgrounds = tmp_path / "bg"
     backgrounds.mkdir()
