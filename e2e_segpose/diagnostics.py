@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from e2e_segpose.data.targets import GridTargets
-from e2e_segpose.metrics import markdown_table
+from e2e_segpose.metrics import markdown_table, table_number
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
 from e2e_segpose.objects import ObjectModel
 
@@ -42,12 +42,16 @@ class KeypointDiagnostics:
         objects: the network's objects, in class order (class ``k`` is ``objects[k - 1]``).
         input_size: network input ``(W, H)`` in pixels (regression units -> pixels).
         conf_threshold: the fusion's keypoint-confidence threshold (authors: 0.5).
+
+    Attributes:
+        skipped: images the caller could not make grid targets for (counted, not added).
     """
 
     def __init__(self, objects: Sequence[ObjectModel], input_size: tuple[int, int], conf_threshold: float = 0.5) -> None:
         self.objects = list(objects)
         self.input_size = (int(input_size[0]), int(input_size[1]))
         self.conf_threshold = float(conf_threshold)
+        self.skipped = 0
         classes = range(1, len(self.objects) + 1)
         self._errors: dict[int, list[np.ndarray]] = {k: [] for k in classes}
         self._centre_errors: dict[int, list[np.ndarray]] = {k: [] for k in classes}
@@ -131,5 +135,4 @@ def write_keypoint_table(rows: Sequence[dict[str, float | int | str]], out_dir: 
         writer = csv.DictWriter(f, fieldnames=header)
         writer.writeheader()
         writer.writerows(rows)
-    cells = [[value if isinstance(value, (str, int)) else round(value, 3 if abs(value) < 1.0 else 1) for value in row.values()] for row in rows]
-    (out / "keypoints.md").write_text(markdown_table(header, cells))
+    (out / "keypoints.md").write_text(markdown_table(header, [[table_number(v) for v in row.values()] for row in rows]))

@@ -137,7 +137,12 @@ def evaluate(
             _synchronise(device)
             evaluation.network_ms.append(1000.0 * (time.perf_counter() - tic))
         output = SegPoseOutput(output.seg_logits.cpu(), output.kp_offsets.cpu(), output.conf_logits.cpu())
-        diagnostics.add(output, [make_grid_targets(small, objects)])
+        try:
+            targets = make_grid_targets(small, objects)
+        except ValueError:  # e.g. an annotated instance behind the camera: no keypoint targets
+            diagnostics.skipped += 1
+        else:
+            diagnostics.add(output, [targets])
         for name in names:
             tic = time.perf_counter()
             estimates = estimate_poses(
@@ -201,6 +206,7 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
         "network_ms_per_image_mean": float(np.mean(evaluation.network_ms)),
         "network_ms_per_image_median": float(np.median(evaluation.network_ms)),
         "fusion_ms_per_object": {row["strategy"]: row["fusion ms/object"] for row in rows},
+        "images_without_keypoint_targets": evaluation.keypoints.skipped if evaluation.keypoints is not None else 0,
     }
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
     keypoints = evaluation.keypoints.rows() if evaluation.keypoints is not None else []

@@ -51,6 +51,7 @@ __all__ = [
     "TableRow",
     "ResultsTable",
     "results_table",
+    "table_number",
     "write_table_csv",
     "write_table_markdown",
     "markdown_table",
@@ -338,6 +339,13 @@ def write_table_csv(table: ResultsTable, path: str | Path) -> Path:
         for row in table.records():
             writer.writerow([*row[:5], f"{row[5]:.4f}", f"{row[6]:.4f}"])
     return path
+
+
+def table_number(value: object) -> object:
+    """A number as a table shows it: floats to 3 decimals below 1 and 2 above; anything else unchanged."""
+    if isinstance(value, float):
+        return round(value, 3 if abs(value) < 1.0 else 2)
+    return value
 
 
 def markdown_table(columns: Sequence[str], rows: Iterable[Sequence[object]], align: str | None = None) -> str:

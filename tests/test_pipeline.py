@@ -125,7 +125,7 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     text = results.read_text()
     for label in ("| baseline | B-10 |", "| baseline | wpnp |", "| fine-tuned | B-10 |", "| fine-tuned | wpnp |"):
         assert label in text, label
-    assert "| model | kp err px |" in text and (tmp_path / "cmp" / "eval_fine-tuned" / "keypoints.md").is_file()
+    assert "| model | seg acc | kp err px |" in text and (tmp_path / "cmp" / "eval_fine-tuned" / "keypoints.md").is_file()
     with (tmp_path / "cmp" / "finetune" / "history.csv").open() as f:
         (log,) = list(csv.DictReader(f))
     assert float(log["pose_capped"]) == float(log["pose_used"])

@@ -23,7 +23,7 @@ from e2e_segpose.model import SegPoseNet, load_checkpoint
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.pipeline import object_records, select_device
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
-from e2e_segpose.train.loop import TrainingRun, fit
+from e2e_segpose.train.loop import CHECKPOINT_NAME, TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
 __all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights", "initial_weights", "first_camera"]
@@ -120,7 +120,8 @@ def train_baseline(
     ``init`` starts from the weights of another of our checkpoints (a warm start: fresh
     optimiser and schedule, epochs counted from 1) instead of a random initialisation; its
     architecture must be the recipe's and its objects the dataset's, in the same order. Its path
-    is kept in the checkpoint (``extra["init"]``). On ``resume`` the run's own checkpoint wins.
+    is kept in the checkpoint (``extra["init"]``). When ``resume`` continues an existing run, its
+    own checkpoint holds the weights and ``init`` is not read again.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -138,7 +139,8 @@ def train_baseline(
 
     dev = select_device(device)
     model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone)
-    if init is not None:
+    continuing = resume and (out_dir / CHECKPOINT_NAME).is_file()
+    if init is not None and not continuing:
         initial_weights(model, init, objects)
     model = model.to(dev)
     criterion = paper_loss(recipe, class_weights.to(dev))

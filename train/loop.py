@@ -69,11 +69,18 @@ class TrainingRun:
 
 
 def _restore(run: TrainingRun) -> tuple[int, list[dict[str, float]]]:
-    """Load the run's checkpoint into model and optimizer; return (next epoch, history)."""
+    """Load the run's checkpoint into model and optimizer; return (next epoch, history).
+
+    Plain data the checkpoint keeps and this run does not set (e.g. the ``init`` a warm start
+    came from) is carried over into ``run.extra``.
+    """
     model, meta = load_checkpoint(run.checkpoint_path)
     state = meta.get("extra", {})
     if "epoch" not in state or "optimizer" not in state:
         raise ValueError(f"{run.checkpoint_path} is not a resumable training checkpoint (no optimiser state)")
+    for key, value in state.items():
+        if key not in ("epoch", "optimizer", "history"):
+            run.extra.setdefault(key, value)
     run.model.load_state_dict(model.state_dict())
     run.optimizer.load_state_dict(state["optimizer"])
     return int(state["epoch"]) + 1, list(state["history"])

@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]
-        keypoints.append(dict(model=label, **summary["keypoints"][-1]))
+        if summary["keypoints"]:
+            keypoints.append(dict(model=label, **summary["keypoints"][-1]))
     command = "segpose compare " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["compare"] else "segpose compare"
     write_results(Path(args.results), rows, keypoints, history, command, recipe_path(args.recipe), args)
     print(Path(args.results).read_text())
@@ -83,14 +84,17 @@ def write_results(
     ``keypoints``: per model, the ``average`` row of its keypoint diagnostics; ``history``: the
     fine-tuning log, one dict per epoch.
     """
-    from e2e_segpose.metrics import markdown_table
+    from e2e_segpose.metrics import markdown_table, table_number
 
     columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "fusion ms/object", "instances"]
     table = markdown_table(columns, [[row[c] for c in columns] for row in rows])
-    kp_columns = ["model", "kp err px", "kp err px median", "cell-centre err px", "<=5px", "<=10px", "conf mean"]
-    kp_table = markdown_table(kp_columns, [[_rounded(row[c]) for c in kp_columns] for row in keypoints])
-    log_columns = [c for c in ("epoch", "loss_pose", "pose_seen", "pose_used", "pose_capped", "loss_pos", "loss_conf") if c in history[0]]
-    log_table = markdown_table(log_columns, [[_rounded(row[c]) for c in log_columns] for row in history])
+    kp_columns = [c for c in (keypoints[0] if keypoints else {}) if c not in ("object", "cells")]
+    kp_table = "(no foreground cell in the test images)\n"
+    if keypoints:
+        kp_table = markdown_table(kp_columns, [[table_number(row.get(c, "")) for c in kp_columns] for row in keypoints])
+    logged = {key for row in history for key in row}
+    log_columns = [c for c in ("epoch", "loss_pose", "pose_seen", "pose_used", "pose_capped", "loss_pos", "loss_conf") if c in logged]
+    log_table = markdown_table(log_columns, [[table_number(row.get(c, "")) for c in log_columns] for row in history])
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         "# Baseline vs end-to-end fine-tuning\n\n"
@@ -100,8 +104,9 @@ def write_results(
         f"keypoint-confidence threshold {args.conf_threshold} (the authors': 0.5).\n\n"
         + table
         + "\nKeypoints of the held-out foreground cells, averaged over objects (`OUT/eval_*/keypoints.md` has them per "
-        "object): error of the predicted 2D keypoints in input pixels, the same error for keypoints left at their "
-        "cell centres, the fractions within 5 and 10 px, and the mean confidence.\n\n"
+        "object): segmentation accuracy, error of the predicted 2D keypoints in input pixels (mean, median), the "
+        "same error for keypoints left at their cell centres, the fractions within 5 and 10 px, the mean confidence "
+        "and the fraction above the fusion's threshold.\n\n"
         + kp_table
         + "\nFine-tuning log (`OUT/finetune/history.csv`), per-batch means: pose loss, ground-truth instances seen, "
         "used (a RANSAC start and a converged weighted PnP) and capped (pose loss at `loss_cap`, hence no gradient).\n\n"
@@ -110,8 +115,3 @@ def write_results(
     )
 
 
-def _rounded(value: object) -> object:
-    """Numbers as they read in a table: 3 decimals below 1, else 2 (ints unchanged)."""
-    if isinstance(value, float):
-        return round(value, 3 if abs(value) < 1.0 else 2)
-    return value

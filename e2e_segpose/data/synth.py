@@ -452,10 +452,16 @@ def _objects_signature(objects: Sequence[ObjectModel]) -> list[dict[str, Any]]:
     return out
 
 
+_SETTINGS_ADDED_LATER = {"rotations": "uniform"}
+"""Settings absent from older ``synth_config.json`` files, with the value those splits were made with."""
+
+
 def _check_or_write_config(split_dir: Path, record: dict[str, Any]) -> None:
     path = split_dir / CONFIG_FILE
     if path.is_file():
         old = read_json(path)
+        if isinstance(old, dict):
+            old = {**_SETTINGS_ADDED_LATER, **old}  # splits written before a setting existed had its default
         if old != record:
             keys = (
                 sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))

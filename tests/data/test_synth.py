@@ -123,6 +123,16 @@ def test_other_settings_into_the_same_split_are_refused(ref_split, tmp_path, cap
     assert _synth(out, "--seed", "5") == 2  # the later --seed wins
     assert "synth_config.json" in capsys.readouterr().err
     assert _files(out) == _files(ref_split)
+    assert _synth(out, "--rotations", "upright") == 2
+    assert "rotations differ" in capsys.readouterr().err
+
+    # a split written before the rotations setting existed was made with uniform rotations
+    config_path = out / "train" / "synth_config.json"
+    config = json.loads(config_path.read_text())
+    del config["rotations"]
+    config_path.write_text(json.dumps(config))
+    assert _synth(out) == 0 and "0 images generated" in capsys.readouterr().out
+    assert _synth(out, "--rotations", "upright") == 2
 
 
 def test_heldout_split_is_heavily_occluded(tmp_path, ref_split):

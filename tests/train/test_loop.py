@@ -104,6 +104,13 @@ def test_warm_start_copies_the_weights_and_refuses_other_networks(tiny_root, tin
     _, warm_meta = load_checkpoint(tmp_path / "warm" / "checkpoint.pt")
     assert warm_meta["extra"]["init"] == str(first) and len(history) == 1
     assert history[0]["loss"] < meta["extra"]["history"][0]["loss"]  # starts where the first run ended
+    # resuming reads the run's own checkpoint, not the init file, and keeps the record of it
+    first.rename(first.with_name("moved.pt"))
+    train_baseline(tiny_recipe(epochs=2), tiny_root, tmp_path / "warm", resume=True, init=first)
+    train_baseline(tiny_recipe(epochs=3), tiny_root, tmp_path / "warm", resume=True)
+    _, resumed = load_checkpoint(tmp_path / "warm" / "checkpoint.pt")
+    assert resumed["extra"]["init"] == str(first) and len(resumed["extra"]["history"]) == 3
+    first.with_name("moved.pt").rename(first)
 
     other = save_checkpoint(tmp_path / "other.pt", SegPoseNet(len(objects), num_keypoints=4, backbone="tiny"), recipe={}, objects=meta["objects"])
     with pytest.raises(ValueError, match="architecture"):
