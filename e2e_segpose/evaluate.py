@@ -31,6 +31,7 @@ from e2e_segpose.metrics import (
     InstanceResult,
     evaluate_instance,
     markdown_table,
+    median_depth_ratio,
     results_table,
     write_table_csv,
     write_table_markdown,
@@ -169,12 +170,17 @@ def evaluate(
     return evaluation
 
 
+def _rounded_or_blank(value: float | None) -> float | str:
+    return "" if value is None else round(value, 3)
+
+
 def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, object]:
     """Write the tables and timings of ``evaluation`` to ``out_dir``; returns the summary.
 
     Files: ``table_<strategy>.csv`` / ``.md`` (per-object, as the paper's Tables 1 and 4),
     ``summary.csv`` / ``summary.md`` (one row per strategy: average REP-5px, ADD-0.1d, fusion ms
-    per object), ``timings.json`` (network ms per image, fusion ms per object) and
+    per object, instances, detected instances and the median estimated-over-true depth),
+    ``timings.json`` (network ms per image, fusion ms per object) and
     ``keypoints.csv`` / ``.md`` (per-object keypoint errors and confidences, see
     :mod:`e2e_segpose.diagnostics`).
     """
@@ -194,6 +200,8 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
                 "ADD-0.1d": round(table.average.add_01d, 2),
                 "fusion ms/object": round(scores.fusion_ms_per_object, 2),
                 "instances": table.average.instances,
+                "detected": table.average.detected,
+                "depth est/gt": _rounded_or_blank(median_depth_ratio(scores.results)),
             }
         )
     with (out / "summary.csv").open("w", newline="") as f:

@@ -52,6 +52,7 @@ __all__ = [
     "ResultsTable",
     "results_table",
     "table_number",
+    "median_depth_ratio",
     "write_table_csv",
     "write_table_markdown",
     "markdown_table",
@@ -183,6 +184,8 @@ class InstanceResult:
         add_m: ADD in metres (ADD-S for symmetric objects); ``None`` = no estimate.
         diameter: object diameter in metres (ADD-0.1d threshold = 0.1 * diameter).
         symmetric: whether the symmetric metrics were used.
+        depth_ratio: estimated over true depth of the object's origin (``t_est[2] / t_gt[2]``);
+            above 1 the estimate is too far, below 1 too near; ``None`` = no estimate.
     """
 
     obj_id: int
@@ -190,6 +193,7 @@ class InstanceResult:
     add_m: float | None
     diameter: float
     symmetric: bool = False
+    depth_ratio: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("rep_px", "add_m"):
@@ -239,7 +243,18 @@ def evaluate_instance(
         add_m=distance(R_est, t_est, R_gt, t_gt, model.points),
         diameter=model.diameter,
         symmetric=model.symmetric,
+        depth_ratio=float(np.asarray(t_est, dtype=np.float64).reshape(3)[2] / np.asarray(t_gt, dtype=np.float64).reshape(3)[2]),
     )
+
+
+def median_depth_ratio(results: Sequence[InstanceResult]) -> float | None:
+    """Median of ``depth_ratio`` over the detected instances (``None`` if there are none).
+
+    A systematic bias of the estimated distance shows here long before ADD-0.1d rises above 0:
+    keypoints drawn towards the object's centre make its projection look smaller, hence farther.
+    """
+    ratios = [r.depth_ratio for r in results if r.depth_ratio is not None]
+    return float(np.median(ratios)) if ratios else None
 
 
 # --------------------------------------------------------------------------- tables

@@ -11,6 +11,7 @@ from e2e_segpose.metrics import (
     add,
     adds,
     evaluate_instance,
+    median_depth_ratio,
     is_correct,
     pose_accuracy,
     rep,
@@ -169,8 +170,13 @@ def test_evaluate_instance_uses_symmetric_variants():
     assert r_asym.add_m == pytest.approx(add(R_est, t, I3, t, asym.points))
     assert r_sym.add_m < 0.1 * sym.diameter < r_asym.add_m
     assert r_sym.add_correct and not r_asym.add_correct
+    assert r_sym.depth_ratio == pytest.approx(1.0)
+    farther = evaluate_instance(asym, I3, t, K, I3, t * 1.25)
+    assert farther.depth_ratio == pytest.approx(1.25)
     missed = evaluate_instance(sym, I3, t, K)
-    assert missed.rep_px is None and missed.add_m is None and not missed.detected
+    assert missed.rep_px is None and missed.add_m is None and not missed.detected and missed.depth_ratio is None
+    assert median_depth_ratio([r_sym, farther, farther, missed]) == pytest.approx(1.25)
+    assert median_depth_ratio([missed]) is None
     assert not missed.rep_correct and not missed.add_correct
     with pytest.raises(ValueError, match="R_est and t_est"):
         evaluate_instance(sym, I3, t, K, R_est=I3)

@@ -42,7 +42,7 @@ def test_eval_writes_tables_for_every_strategy(trained, tiny_root, tmp_path, cap
     timings = json.loads((out / "timings.json").read_text())
     assert timings["images"] == 4 and timings["network_ms_per_image_mean"] > 0
     summary = (out / "summary.csv").read_text().splitlines()
-    assert summary[0].startswith("strategy,REP-5px,ADD-0.1d") and len(summary) == 5
+    assert summary[0] == "strategy,REP-5px,ADD-0.1d,fusion ms/object,instances,detected,depth est/gt" and len(summary) == 5
     assert "| B-10 |" in capsys.readouterr().out
 
 

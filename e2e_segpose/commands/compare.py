@@ -86,7 +86,7 @@ def write_results(
     """
     from e2e_segpose.metrics import markdown_table, table_number
 
-    columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "fusion ms/object", "instances"]
+    columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "fusion ms/object", "instances", "detected", "depth est/gt"]
     table = markdown_table(columns, [[row[c] for c in columns] for row in rows])
     kp_columns = [c for c in (keypoints[0] if keypoints else {}) if c not in ("object", "cells")]
     kp_table = "(no foreground cell in the test images)\n"
@@ -100,7 +100,8 @@ def write_results(
         "# Baseline vs end-to-end fine-tuning\n\n"
         f"Held-out split `{args.split}` of `{args.data}`; baseline checkpoint `{args.baseline}`, fine-tuned "
         f"with `{recipe_file.name}` into `{args.out}/finetune`. REP-5px and ADD-0.1d in % (ADD-S for symmetric "
-        "objects), averaged over objects; fusion ms per ground-truth object on this machine's CPU; "
+        "objects), averaged over objects; fusion ms per ground-truth object on this machine's CPU; detected: "
+        "instances that got a pose; depth est/gt: median estimated over true distance of the detected instances; "
         f"keypoint-confidence threshold {args.conf_threshold} (the authors': 0.5).\n\n"
         + table
         + "\nKeypoints of the held-out foreground cells, averaged over objects (`OUT/eval_*/keypoints.md` has them per "

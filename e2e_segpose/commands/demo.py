@@ -23,7 +23,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     parser.add_argument("--recipe", default="demo", help="training recipe (default demo)")
     parser.add_argument("--n-train", type=int, default=1000, help="training images (default 1000)")
-    parser.add_argument("--n-test", type=int, default=60, help="held-out test images (default 60)")
+    parser.add_argument("--n-test", type=int, default=300, help="held-out test images (default 300)")
     parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     parser.add_argument(
         "--rotations",
