@@ -34,7 +34,8 @@ demo: $(STAMP)
 	$(BIN)/segpose demo --out $(DEMO_OUT) $(if $(wildcard $(PRETRAINED)),--pretrained $(PRETRAINED))
 
 # Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md.
-# The CPU-trained demo network's confidences stay below the authors' 0.5 threshold, hence 0 here.
+# Only 8 % of the CPU-trained demo network's cells pass the authors' 0.5 confidence threshold
+# (README, "What the demo shows"), hence 0 here; COMPARE_CONF=0.5 gives the authors' setting.
 COMPARE_CONF ?= 0.0
 
 compare: $(STAMP)

@@ -118,13 +118,14 @@ def write_readme(report, summary: dict, recipe_name: str, args: argparse.Namespa
         "(ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
         + "With the authors' fusion thresholds (class probability 0.3, keypoint confidence 0.5):\n\n"
         + (report / "summary.md").read_text()
-        + f"\nWith the keypoint-confidence threshold lowered to {args.relaxed_conf} (`relaxed/`): a CPU-trained network "
-        "whose confidences, trained toward exp(-tau * error), stay below 0.5 gets no B-n / HC candidate at the authors' "
-        "threshold.\n\n"
+        + f"\nWith the keypoint-confidence threshold lowered to {args.relaxed_conf} (`relaxed/`). A CPU-trained network's "
+        "confidences, trained toward exp(-tau * error), pass 0.5 only where its keypoints are within about 10 px of the "
+        "truth, so at the authors' threshold B-n and HC pose few instances (`keypoints.md`: errors and confidences).\n\n"
         + (report / "relaxed" / "summary.md").read_text()
         + f"\nNetwork: {timings['network_ms_per_image_mean']:.1f} ms per image (mean, this machine).\n\n"
         "Files: `summary.csv|md` (one row per strategy), `table_<strategy>.csv|md` (per object, as the paper's "
-        "Tables 1 and 4), `timings.json`, `loss.png` and `history.csv` (training), `figures/` (the paper's Fig. 3 "
+        "Tables 1 and 4), `keypoints.csv|md` (per object: keypoint errors against the cell-centre level, "
+        "confidences), `timings.json`, `loss.png` and `history.csv` (training), `figures/` (the paper's Fig. 3 "
         "rows: segmentation, all candidates, B-10 selection, pose; ground truth green, estimate red).\n"
     )
     (report / "README.md").write_text(text)
