@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 
+from e2e_segpose.commands.synth import add_rotations_argument
+
 DEMO_STRATEGIES = "NF,HC,B-10,oracle,wpnp"
 
 
@@ -25,12 +27,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--n-train", type=int, default=1000, help="training images (default 1000)")
     parser.add_argument("--n-test", type=int, default=300, help="held-out test images (default 300)")
     parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
-    parser.add_argument(
-        "--rotations",
-        choices=("uniform", "upright"),
-        default="upright",
-        help="object orientations of the synthetic images (default upright tabletop views; uniform: the paper's SO(3))",
-    )
+    add_rotations_argument(parser, default="upright")
     parser.add_argument("--workers", type=int, default=2, help="processes for the synthesis (default 2)")
     parser.add_argument("--figures", type=int, default=4, help="test images drawn as Fig. 3 rows (default 4)")
     parser.add_argument("--strategies", default=DEMO_STRATEGIES, help=f"fusion strategies (default {DEMO_STRATEGIES})")

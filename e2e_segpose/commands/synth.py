@@ -21,12 +21,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None, help="split folder name (default: train, or test with --heldout)")
     p.add_argument("--heldout", action="store_true", help="held-out test split: heavy occlusion, split 'test'")
     p.add_argument("--occlusion", choices=("normal", "heavy"), default=None, help="occlusion profile (default normal)")
-    p.add_argument(
-        "--rotations",
-        choices=("uniform", "upright"),
-        default="uniform",
-        help="object orientations: uniform on SO(3) (default, the paper) or upright tabletop views",
-    )
+    add_rotations_argument(p, default="uniform")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     p.add_argument("--models", default=None, help="BOP models/ folder to render instead of the embedded objects")
@@ -47,6 +42,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--image-format", choices=("jpg", "png"), default="jpg", help="rgb image format (default jpg)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def add_rotations_argument(parser: argparse.ArgumentParser, default: str) -> None:
+    """``--rotations uniform|upright`` (``e2e_segpose.data.synth.ROTATION_SAMPLERS``), shared with ``demo``."""
+    parser.add_argument(
+        "--rotations",
+        choices=("uniform", "upright"),
+        default=default,
+        help=f"object orientations: uniform on SO(3) (the paper) or upright tabletop views (default {default})",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
