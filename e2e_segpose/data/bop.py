@@ -43,6 +43,7 @@ __all__ = [
     "SceneWriter",
     "atomic_write_bytes",
     "check_intrinsics",
+    "check_pose",
     "check_sample",
     "copy_models",
     "encode_image",
@@ -92,6 +93,14 @@ def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
     if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
         raise ValueError(f"{name} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
     return K
+
+
+def check_pose(R: np.ndarray, t: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``R (3, 3)`` and ``t (3,)`` as float64, or raise ValueError naming ``name``."""
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
+        raise ValueError(f"{name}: R must be finite (3, 3) and t finite (3,), got {R.shape} and {t.shape}")
+    return R, t
 
 
 # ---------------------------------------------------------------------------------------------
@@ -470,9 +479,7 @@ def check_sample(sample: Sample, name: str = "sample") -> None:
     hw = image.shape[:2]
     for k, inst in enumerate(sample.instances):
         where = f"{name}.instances[{k}]"
-        R, t = np.asarray(inst.R), np.asarray(inst.t)
-        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
-            raise ValueError(f"{where}: R must be finite (3, 3) and t finite (3,), got {R.shape} and {t.shape}")
+        check_pose(inst.R, inst.t, where)
         mask = np.asarray(inst.mask_visib)
         if mask.shape != hw:
             raise ValueError(f"{where}.mask_visib must have the image's shape {hw}, got {mask.shape}")

@@ -57,8 +57,8 @@ GL_PLATFORM = _select_gl_platform()
 
 import pyrender  # noqa: E402  (the platform must be chosen before PyOpenGL is imported)
 
-from e2e_segpose.data.bop import check_intrinsics, mask_bbox  # noqa: E402
-from e2e_segpose.geometry import project  # noqa: E402
+from e2e_segpose.data.bop import check_intrinsics, check_pose, mask_bbox  # noqa: E402
+from e2e_segpose.geometry import intrinsics_matrix, pose_matrix, project, transform_points  # noqa: E402
 from e2e_segpose.objects import ObjectModel  # noqa: E402
 
 __all__ = ["GL_PLATFORM", "Lighting", "Rendering", "Silhouette", "Renderer", "ObjectPose"]
@@ -179,14 +179,7 @@ def _check_poses(objects_and_poses: Sequence[ObjectPose]) -> list[tuple[ObjectMo
         if len(item) != 3 or not isinstance(item[0], ObjectModel):
             raise ValueError(f"objects_and_poses[{i}] must be (ObjectModel, R (3, 3), t (3,))")
         model, R, t = item
-        R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
-        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
-            raise ValueError(
-                f"objects_and_poses[{i}]: R must be finite (3, 3) and t finite (3,), got {R.shape} and {t.shape}"
-            )
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t
-        out.append((model, T))
+        out.append((model, pose_matrix(*check_pose(R, t, f"objects_and_poses[{i}]"))))
     return out
 
 
@@ -357,10 +350,6 @@ def _shear(K_target: np.ndarray, K_gl: np.ndarray) -> np.ndarray:
     return M
 
 
-def _gl_intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
 _ATLAS_SIDES = (128, 192, 256, 320, 384, 448, 512)
 """Sides of the square atlas pages (one pooled GL context each); the smallest that holds all
 silhouette boxes on one page is used, since a pass costs about its pixel count."""
@@ -459,7 +448,7 @@ class Renderer:
         K = check_intrinsics(K)
         items = _check_poses(objects_and_poses)
         stage = self._main
-        K_gl = _gl_intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        K_gl = intrinsics_matrix(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         stage.set_camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         skew = _shear(K, K_gl)
         nodes = stage.place([m for m, _ in items], [skew @ T for _, T in items])
@@ -555,7 +544,7 @@ class Renderer:
     def _footprint(self, index: int, model: ObjectModel, T: np.ndarray, K: np.ndarray) -> _Footprint:
         """Image box holding every pixel the object can cover (1 px margin) and its depth range."""
         hull = self._hull(model)
-        cam = hull @ T[:3, :3].T + T[:3, 3]
+        cam = transform_points(T[:3, :3], T[:3, 3], hull)
         if cam[:, 2].min() <= self.znear:
             raise ValueError(
                 f"objects_and_poses[{index}] (obj_id {model.obj_id}) is not entirely in front of the camera "
@@ -591,7 +580,7 @@ class Renderer:
             self._atlas[size] = _Stage(*size, self.znear, self.zfar, self.double_sided)
         stage = self._atlas[size]
         fx, fy = K[0, 0], K[1, 1]
-        K_gl = _gl_intrinsics(fx, fy, 0.0, 0.0)
+        K_gl = intrinsics_matrix(fx, fy, 0.0, 0.0)
         stage.set_camera(fx, fy, 0.0, 0.0)
         matrices = []
         for tile, ax, ay in page:

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from e2e_segpose.model.checkpoint import CHECKPOINT_FORMAT, check_state_dict, read_weights_only
+from e2e_segpose.model.checkpoint import CHECKPOINT_FORMAT, check_state_dict, expected_shapes, read_weights_only
 from e2e_segpose.model.layers import ConvUnit
 from e2e_segpose.model.network import SegPoseNet
 
@@ -99,7 +99,7 @@ def load_authors_checkpoint(path_or_state_dict: str | os.PathLike | Mapping[str,
     state, source = _as_state_dict(path_or_state_dict)
     key_map = authors_key_map(model)
     _check_num_objects(state, key_map["seg_stream.out.conv.weight"], num_objects, source)
-    shapes = {key_map[key]: value.shape for key, value in model.state_dict().items()}
+    shapes = {key_map[key]: shape for key, shape in expected_shapes(model).items()}
     check_state_dict(state, shapes, source)
     model.load_state_dict({ours: state[authors] for ours, authors in key_map.items()})
     return model.eval()

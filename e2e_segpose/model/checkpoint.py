@@ -32,6 +32,7 @@ __all__ = [
     "load_checkpoint",
     "check_state_dict",
     "read_weights_only",
+    "expected_shapes",
 ]
 
 CHECKPOINT_FORMAT = "e2e-segpose-checkpoint"
