@@ -280,6 +280,30 @@ class PoseEstimate:
 # stage 1: instances
 
 
+def cell_candidates(
+    output: SegPoseOutput, image: torch.Tensor | int, cell: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Keypoints, confidences and centres of the given cells only (keeps the autograd graph).
+
+    Args:
+        output: network output for a batch.
+        image: ``(F,)`` batch index of each cell, or one index for all of them.
+        cell: ``(F,)`` int64 flat (row-major) grid indices.
+
+    Returns:
+        ``keypoints (F, N, 2)`` and ``centres (F, 2)`` normalised to [0, 1] of the input width
+        and height (``(c + h) / 10``, as :meth:`SegPoseOutput.keypoints`), and
+        ``confidences (F, N)``.
+    """
+    s_h, s_w = output.grid_size
+    offsets = output.kp_offsets
+    image = torch.as_tensor(image, device=cell.device).expand_as(cell)  # both advanced indices: (F, ...) first
+    centres = cell_centres(s_h, s_w, device=offsets.device, dtype=offsets.dtype).flatten(1)[:, cell].T  # (F, 2) units
+    keypoints = (offsets.flatten(3)[image, :, :, cell] + centres[:, None, :]) / KEYPOINT_SCALE
+    confidences = output.conf_logits.flatten(2)[image, :, cell].sigmoid()
+    return keypoints, confidences, centres / KEYPOINT_SCALE
+
+
 def detect_instances(
     output: SegPoseOutput,
     image_size: tuple[float, float],
@@ -307,10 +331,7 @@ def detect_instances(
     with torch.no_grad():
         prob, labels = output.seg_probs().flatten(2).max(dim=1)  # (B, S_h * S_w)
         image, cell = ((labels > 0) & (prob > config.min_cell_prob)).nonzero(as_tuple=True)  # (F,), row-major
-    # candidates of the F foreground cells only: (c + h) / 10 as SegPoseOutput.keypoints()
-    centres = cell_centres(s_h, s_w, device=scale.device, dtype=scale.dtype).flatten(1)[:, cell].T  # (F, 2)
-    normalised = (output.kp_offsets.flatten(3)[image, :, :, cell] + centres[:, None, :]) / KEYPOINT_SCALE  # (F, N, 2)
-    confidences = output.conf_logits.flatten(2)[image, :, cell].sigmoid()  # (F, N)
+    normalised, confidences, centres = cell_candidates(output, image, cell)  # of the F foreground cells only
     with torch.no_grad():
         mean_kp = normalised.mean(dim=1)  # (F, 2), normalised units
         mean_conf = torch.nan_to_num(confidences.mean(dim=1), nan=-1.0)
@@ -330,7 +351,7 @@ def detect_instances(
                     keypoints=normalised[sel] * scale,
                     confidences=confidences[sel],
                     class_probs=probs_k,
-                    cell_centres=centres[sel] / KEYPOINT_SCALE * scale,
+                    cell_centres=centres[sel] * scale,
                 )
             )
     return instances

@@ -20,9 +20,9 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from e2e_segpose.fusion import InstanceCells, PoseEstimate
+from e2e_segpose.fusion import InstanceCells, PoseEstimate, cell_candidates
 from e2e_segpose.layers import PnPResult, weighted_pnp
-from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
+from e2e_segpose.model.output import SegPoseOutput
 
 __all__ = ["instance_from_cells", "padded_candidates", "normalise_weights", "refine_poses", "refine_estimates"]
 
@@ -37,14 +37,10 @@ def instance_from_cells(output: SegPoseOutput, image: int, cells: torch.Tensor, 
         class_index: network class of the instance (1-based).
         image_size: ``(W, H)`` of the image the keypoints are expressed in, pixels.
     """
-    s_h, s_w = output.grid_size
-    num_kp = output.kp_offsets.shape[1]
     scale = torch.tensor(image_size, dtype=output.kp_offsets.dtype, device=output.kp_offsets.device)
-    keypoints = output.keypoints()[image].permute(2, 3, 0, 1).reshape(s_h * s_w, num_kp, 2)[cells] * scale
-    confidences = output.confidences()[image].permute(1, 2, 0).reshape(s_h * s_w, num_kp)[cells]
-    probs = output.seg_probs()[image, class_index].reshape(-1)[cells]
-    centres = (cell_centres(s_h, s_w, device=scale.device, dtype=scale.dtype) / KEYPOINT_SCALE).flatten(1).T[cells] * scale
-    return InstanceCells(class_index, (s_h, s_w), cells, keypoints, confidences, probs, centres)
+    keypoints, confidences, centres = cell_candidates(output, image, cells)
+    probs = output.seg_logits[image].flatten(1)[:, cells].softmax(dim=0)[class_index]
+    return InstanceCells(class_index, output.grid_size, cells, keypoints * scale, confidences, probs, centres * scale)
 
 
 def padded_candidates(instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
