@@ -317,10 +317,11 @@ def _pose_points(R, t, R_gt, t_gt, points) -> tuple[torch.Tensor, torch.Tensor]:
     return transform_points(R, t, points), transform_points(R_gt, t_gt, points)
 
 
-def _mean_distance(estimated: torch.Tensor, truth: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
-    """``(I,)`` mean distance of corresponding points, or to the nearest point where ``symmetric``."""
-    paired = (estimated - truth).norm(dim=-1).mean(-1)
-    nearest = torch.cdist(estimated, truth).min(dim=-1).values.mean(-1)
+def _mean_distance(queries: torch.Tensor, targets: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """``(I,)`` mean distance of corresponding points ``(I, P, D)``, or, where ``symmetric``, mean over
+    ``queries`` of the distance to the nearest of ``targets`` (the direction of the matching metric)."""
+    paired = (queries - targets).norm(dim=-1).mean(-1)
+    nearest = torch.cdist(queries, targets).min(dim=-1).values.mean(-1)
     return torch.where(symmetric, nearest, paired)
 
 
@@ -336,10 +337,11 @@ def pose_loss(
 ) -> torch.Tensor:
     """Per-instance pose loss: ADD (ADD-S for symmetric objects) in units of the diameter, capped.
 
-    ``ADD = mean_p ||(R p + t) - (R_gt p + t_gt)||`` and ``ADD-S = mean_p min_q ||(R p + t) -
-    (R_gt q + t_gt)||`` (Hinterstoisser et al. 2012), divided by the object diameter, so the
-    loss is the quantity the ADD-0.1d metric thresholds at 0.1. Losses above ``cap`` are
-    clamped (no gradient), so a badly initialised instance cannot dominate a batch.
+    ``ADD = mean_p ||(R p + t) - (R_gt p + t_gt)||`` and ``ADD-S = mean_p min_q ||(R_gt p + t_gt) -
+    (R q + t)||`` (Hinterstoisser et al. 2012; over the true points, as :func:`metrics.adds`),
+    divided by the object diameter, so the loss is the quantity the ADD-0.1d metric thresholds
+    at 0.1. Losses above ``cap`` are clamped (no gradient), so a badly initialised instance
+    cannot dominate a batch.
 
     Args:
         R, R_gt: ``(I, 3, 3)`` estimated and ground-truth rotations.
@@ -353,7 +355,7 @@ def pose_loss(
         ``(I,)`` losses.
     """
     estimated, truth = _pose_points(R, t, R_gt, t_gt, points)
-    return (_mean_distance(estimated, truth, symmetric) / diameter).clamp(max=cap)
+    return (_mean_distance(truth, estimated, symmetric) / diameter).clamp(max=cap)
 
 
 def reprojection_pose_loss(

@@ -27,6 +27,30 @@ def test_pose_loss_by_hand():
     assert float(pose_loss(eye, shifted * 100, eye, zero, points, d, torch.tensor([False]), cap=1.0)) == 1.0
 
 
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_pose_losses_equal_the_metrics_they_train_for(symmetric):
+    """On points where the nearest-point direction matters, the losses are the evaluation's numbers."""
+    from e2e_segpose.geometry import random_rotation
+    from e2e_segpose.losses import reprojection_pose_loss
+    from e2e_segpose.metrics import add, adds, rep
+
+    rng = np.random.default_rng(0)
+    points = rng.normal(scale=0.05, size=(60, 3)) * [1.0, 0.5, 0.2]  # anisotropic: ADD-S(a, b) != ADD-S(b, a)
+    R_gt, t_gt = random_rotation(rng), np.array([0.02, -0.01, 0.8])
+    R, t = random_rotation(rng), t_gt + [0.03, 0.0, 0.1]
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    diameter = 0.3
+    as_batch = [torch.from_numpy(np.asarray(x, dtype=np.float64))[None] for x in (R, t, R_gt, t_gt, points)]
+    sym = torch.tensor([symmetric])
+    metric = (adds if symmetric else add)(R, t, R_gt, t_gt, points)
+    assert abs(adds(R, t, R_gt, t_gt, points) - adds(R_gt, t_gt, R, t, points)) > 1e-4  # the test can tell
+    loss = pose_loss(*as_batch, torch.tensor([diameter], dtype=torch.float64), sym, cap=100.0)
+    assert float(loss) * diameter == pytest.approx(metric, rel=1e-9)
+    K_t = torch.from_numpy(K)[None]
+    loss_px = reprojection_pose_loss(*as_batch, K_t, sym, cap=100.0)
+    assert float(loss_px) * 10.0 == pytest.approx(rep(R, t, R_gt, t_gt, K, points, symmetric=symmetric), rel=1e-9)
+
+
 @pytest.fixture
 def tiny_batch(tiny_root, tiny_recipe):
     """The first two tiny images as a training batch."""
