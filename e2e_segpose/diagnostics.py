@@ -74,15 +74,13 @@ class KeypointDiagnostics:
                     f"targets: grid {target.grid_size} with {target.kp2d.shape[2]} keypoints does not match the "
                     f"output's grid {(s_h, s_w)} with {n} keypoints"
                 )
-        scale = torch.tensor(self.input_size, dtype=torch.float64) / KEYPOINT_SCALE  # units -> px, (2,)
-        offsets = output.kp_offsets.detach().to("cpu", torch.float64)
-        centres = cell_centres(s_h, s_w, dtype=torch.float64)  # (2, S_h, S_w)
-        predicted = (offsets + centres).permute(0, 3, 4, 1, 2) * scale  # (B, S_h, S_w, N, 2) px
-        centres_px = centres.permute(1, 2, 0)[:, :, None, :] * scale  # (S_h, S_w, 1, 2)
+        size = torch.tensor(self.input_size, dtype=torch.float64)  # normalised [0, 1] -> px, (2,)
+        predicted = output.keypoints().detach().to("cpu", torch.float64).permute(0, 3, 4, 1, 2) * size  # (B, S_h, S_w, N, 2)
+        centres_px = (cell_centres(s_h, s_w, dtype=torch.float64) / KEYPOINT_SCALE).permute(1, 2, 0)[:, :, None, :] * size
         confidences = output.confidences().detach().to("cpu", torch.float64).permute(0, 2, 3, 1)  # (B, S_h, S_w, N)
         seg_class = output.seg_logits.detach().argmax(dim=1).cpu()  # (B, S_h, S_w)
         for i, target in enumerate(targets):
-            truth = torch.from_numpy(np.asarray(target.kp2d, dtype=np.float64)) * scale  # (S_h, S_w, N, 2)
+            truth = torch.from_numpy(np.asarray(target.kp2d, dtype=np.float64)) / KEYPOINT_SCALE * size  # (S_h, S_w, N, 2)
             cls = torch.from_numpy(np.asarray(target.cls))
             for k in cls.unique().tolist():
                 if k == 0 or k not in self._errors:

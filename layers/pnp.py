@@ -15,6 +15,8 @@ from typing import NamedTuple, Optional
 import torch
 from torch import nn
 
+from e2e_segpose.geometry import transform_points
+
 from .epnp import weighted_epnp
 from .lm import levenberg_marquardt, spd_solve
 from .reprojection import (
@@ -183,8 +185,7 @@ def _usable_points(weight: torch.Tensor) -> torch.Tensor:
 
 def _in_front(problem: _Problem, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``(B, M)`` bool: positive projective depth ``(K (R X + t))_z``."""
-    p = problem.x3d @ R.transpose(1, 2) + t[:, None]
-    return (p @ problem.K.transpose(1, 2))[..., 2] > 0
+    return (transform_points(R, t, problem.x3d) @ problem.K.transpose(1, 2))[..., 2] > 0
 
 
 def _drop_points(problem: _Problem, keep: torch.Tensor) -> _Problem:
