@@ -51,7 +51,6 @@ class StrategyResults:
 
     results: list[InstanceResult] = field(default_factory=list)
     fusion_seconds: float = 0.0
-    poses: int = 0
 
     @property
     def fusion_ms_per_object(self) -> float:
@@ -160,7 +159,6 @@ def evaluate(
             )[0]
             scores = evaluation.strategies[name]
             scores.fusion_seconds += time.perf_counter() - tic
-            scores.poses += len(estimates)
             scores.results.extend(match_estimates(sample, estimates, objects))
         evaluation.images += 1
     if evaluation.images == 0:

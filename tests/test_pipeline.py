@@ -128,6 +128,6 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     assert "| model | seg acc | kp err px |" in text and (tmp_path / "cmp" / "eval_fine-tuned" / "keypoints.md").is_file()
     with (tmp_path / "cmp" / "finetune" / "history.csv").open() as f:
         (log,) = list(csv.DictReader(f))
-    assert float(log["pose_capped"]) == float(log["pose_used"])
+    assert float(log["pose_capped"]) == float(log["pose_used"]) > 0
     assert "| epoch | loss_pose | pose_seen | pose_used | pose_capped |" in text
     assert 'name = "e2e_tiny"' in text

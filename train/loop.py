@@ -149,7 +149,8 @@ def fit(
 
 
 def export_weights(checkpoint: str | Path, destination: str | Path) -> Path:
-    """Copy a training checkpoint without its optimiser state (for sharing; about a third the size).
+    """Copy a training checkpoint without its optimiser state (for sharing): a third of the size
+    after Adam (two moment buffers per weight), half after SGD with momentum (one).
 
     The result still holds the weights, recipe, objects, class weights, camera and history, so it
     evaluates, predicts and fine-tunes like the original, but cannot ``--resume`` its training.

@@ -151,8 +151,7 @@ def test_repeated_instances(tmp_path):
     for sample in BopDataset(tmp_path, "train"):
         ids = [i.obj_id for i in sample.instances]
         assert len(ids) == 8 and len(set(ids)) < 8
-        masks = np.stack([i.mask_visib for i in sample.instances])
-        assert masks.sum(axis=0).max() <= 1  # each pixel belongs to one instance
+        assert len({tuple(np.round(i.t, 6)) for i in sample.instances}) == 8  # repeats are placed apart
 
 
 def _coloured_box(obj_id: int, extents, colour) -> ObjectModel:

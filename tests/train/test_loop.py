@@ -65,7 +65,7 @@ def test_training_lowers_the_loss_and_checkpoints_are_self_describing(tiny_root,
     assert len(meta["objects"][0]["keypoints"]) == 8 and meta["extra"]["camera"]["width"] == 128
 
     exported = export_weights(tmp_path / "run" / "checkpoint.pt", tmp_path / "shared.pt")
-    assert exported.stat().st_size < 0.6 * (tmp_path / "run" / "checkpoint.pt").stat().st_size
+    assert exported.stat().st_size < 0.4 * (tmp_path / "run" / "checkpoint.pt").stat().st_size  # Adam: a third
     installed = install_pretrained(exported, tmp_path / "demo", meta["recipe"])
     assert [int(r["epoch"]) for r in _rows(tmp_path / "demo")] == list(range(1, 7))
     assert (tmp_path / "demo" / "loss.png").is_file() and installed.is_file()
