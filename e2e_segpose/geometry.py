@@ -1,23 +1,23 @@
 """Camera projection, rigid transforms and rotation conversions.
 
-Conventions (see ``DESIGN.md``): metres; object-to-camera pose ``x_cam = R @ X + t`` with
-``R (..., 3, 3)`` and ``t (..., 3)``; OpenCV camera (x right, y down, z forward) with pixel
-centres at integer coordinates.
+Conventions: metres; object-to-camera pose ``x_cam = R @ X + t`` with ``R (..., 3, 3)`` and
+``t (..., 3)``; OpenCV camera (x right, y down, z forward) with pixel centres at integer
+coordinates.
 
-``transform_points``, ``project_points`` and ``project`` accept either NumPy arrays or torch
-tensors (they only use operators both share), so the same code serves the metrics (NumPy) and
-the network/PnP hot paths (batched torch). Rotation conversions on tensors use kornia.
+``transform_points``, ``project`` and ``project_points`` (from :mod:`e2e_segpose.layers.camera`)
+accept either NumPy arrays or torch tensors (they only use operators both share), so the same
+code serves the metrics (NumPy) and the network/PnP hot paths (batched torch).
+``axis_angle_to_rotation_matrix`` is the PnP layer's (:mod:`e2e_segpose.layers.so3`, bit-identical
+to kornia's); ``rotation_matrix_to_axis_angle`` is kornia's.
 """
 
 from __future__ import annotations
 
-from typing import TypeVar
-
 import numpy as np
-import torch
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_axis_angle
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
-Array = TypeVar("Array", np.ndarray, torch.Tensor)
+from e2e_segpose.layers.camera import project, project_points, transform_points
+from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
 
 __all__ = [
     "transform_points",
@@ -29,49 +29,6 @@ __all__ = [
     "axis_angle_to_rotation_matrix",
     "rotation_matrix_to_axis_angle",
 ]
-
-
-def transform_points(R: Array, t: Array, points: Array) -> Array:
-    """Apply the rigid transform ``x -> R x + t`` to a set of points.
-
-    Args:
-        R: rotations ``(..., 3, 3)``.
-        t: translations ``(..., 3)``.
-        points: points ``(..., P, 3)`` in the source frame.
-
-    Returns:
-        Transformed points ``(..., P, 3)``.
-    """
-    return points @ R.swapaxes(-1, -2) + t[..., None, :]
-
-
-def project(points_cam: Array, K: Array) -> Array:
-    """Pinhole projection of camera-frame points to pixels.
-
-    Args:
-        points_cam: points ``(..., P, 3)`` in the camera frame (z > 0 in front of the camera).
-        K: intrinsics ``(..., 3, 3)``.
-
-    Returns:
-        Pixel coordinates ``(..., P, 2)``; pixel centres are at integer coordinates.
-    """
-    uvw = points_cam @ K.swapaxes(-1, -2)
-    return uvw[..., :2] / uvw[..., 2:3]
-
-
-def project_points(points: Array, K: Array, R: Array, t: Array) -> Array:
-    """Project object-frame points with pose ``(R, t)`` and intrinsics ``K``.
-
-    Args:
-        points: object points ``(..., P, 3)``.
-        K: intrinsics ``(..., 3, 3)``.
-        R: rotations ``(..., 3, 3)``.
-        t: translations ``(..., 3)``.
-
-    Returns:
-        Pixel coordinates ``(..., P, 2)``.
-    """
-    return project(transform_points(R, t, points), K)
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:

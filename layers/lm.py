@@ -17,6 +17,7 @@ optimum is then reached to working precision).
 
 Run under ``torch.no_grad()`` for the implicit backward, with gradients enabled to unroll: the
 accept/reject decisions and the damping are then constants and the steps are differentiated.
+:func:`solve_native`, the layer's ``"native"`` backend, does either by ``backward``.
 """
 
 from __future__ import annotations
@@ -34,8 +35,9 @@ from .reprojection import (
     step_size,
     weighted_cost,
 )
+from .types import PnPProblem, Solution, SolverOptions
 
-__all__ = ["LMResult", "levenberg_marquardt", "spd_solve"]
+__all__ = ["LMResult", "levenberg_marquardt", "spd_solve", "solve_native"]
 
 _DAMPING_INIT = 1e-9
 _DAMPING_MIN = 1e-10
@@ -139,6 +141,22 @@ def levenberg_marquardt(
             converged = converged.index_copy(0, idx, state.converged)
             active = active.index_copy(0, idx, state.active)
     return LMResult(R, t, converged)
+
+
+def solve_native(
+    problem: PnPProblem, R: torch.Tensor, t: torch.Tensor, active: torch.Tensor, options: SolverOptions
+) -> Solution:
+    """The ``"native"`` backend (a :data:`~.types.Solver`): :func:`levenberg_marquardt` from ``(R, t)``.
+
+    With ``options.backward == "unroll"`` (and gradients enabled) the iterations are
+    differentiated; with ``"implicit"`` they run without gradient on the detached problem and
+    the layer attaches the implicit gradient.
+    """
+    unroll = options.backward == "unroll"
+    problem = problem if unroll else problem.detach()
+    with torch.set_grad_enabled(unroll and torch.is_grad_enabled()):
+        lm = levenberg_marquardt(*problem, R, t, active, options.max_iters, options.tol)
+    return Solution(lm.R, lm.t, lm.converged, differentiable=unroll)
 
 
 class _Step(NamedTuple):

@@ -4,7 +4,9 @@ See ``docs/pnp.md`` for the objective, the implicit gradient and the degenerate 
 the forward pass runs batched Levenberg-Marquardt (:mod:`.lm`) from a weighted EPnP start
 (:mod:`.epnp`) or from a given pose; the backward pass differentiates the optimum by the
 implicit function theorem with the exact Hessian (:mod:`.reprojection`), or unrolls the
-iterations; ``backend="theseus"`` solves the same problem with theseus as a reference.
+iterations. The solvers are the :data:`BACKENDS` table's entries, all of the
+:data:`~.types.Solver` signature: ``"native"`` (:func:`.lm.solve_native`) and ``"theseus"``
+(:func:`.theseus_backend.solve_theseus`, an independent reference).
 """
 
 from __future__ import annotations
@@ -15,10 +17,9 @@ from typing import NamedTuple, Optional
 import torch
 from torch import nn
 
-from e2e_segpose.geometry import transform_points
-
+from .camera import transform_points
 from .epnp import weighted_epnp
-from .lm import levenberg_marquardt, spd_solve
+from .lm import solve_native, spd_solve
 from .reprojection import (
     exact_hessian,
     gauss_newton_system,
@@ -29,54 +30,19 @@ from .reprojection import (
     step_size,
     weighted_cost,
 )
+from .theseus_backend import solve_theseus
+from .types import PnPProblem, PnPResult, Solution, Solver, SolverOptions
 
-__all__ = ["PnPResult", "weighted_pnp", "WeightedPnP", "BACKENDS", "BACKWARD_MODES", "default_tol"]
+__all__ = ["weighted_pnp", "WeightedPnP", "BACKENDS", "BACKWARD_MODES", "default_tol"]
 
-BACKENDS = ("native", "theseus")
+BACKENDS: dict[str, Solver] = {"native": solve_native, "theseus": solve_theseus}
+"""The solvers by the name that ``backend`` takes."""
 BACKWARD_MODES = ("implicit", "unroll")
 WEIGHT_EPS = 1e-6
 """A correspondence counts as usable when its weight exceeds this fraction of the problem's largest weight."""
 SPREAD_EPS = 1e-10
 """3D points are collinear when their second principal variance is below this fraction of the first."""
 MIN_POINTS = 4
-
-
-class PnPResult(NamedTuple):
-    """Output of :func:`weighted_pnp`.
-
-    Attributes:
-        R: rotations ``(B, 3, 3)``, object to camera (``x_cam = R @ X + t``).
-        t: translations ``(B, 3)``.
-        cost: ``sum w^2 ||proj(K, R x3d + t) - x2d||^2`` at the returned pose ``(B,)``; 0 for
-            degenerate problems.
-        converged: ``(B,)`` bool. Gradients flow only through converged problems.
-        covariance: ``(B, 6, 6)`` pose covariance in the tangent ``[omega, v]`` (left update of
-            the camera-frame points ``p -> Exp(omega) p + v``): ``cost / (n - 6) * A^-1`` with
-            ``A`` the Gauss-Newton matrix and ``n`` the number of weighted residuals; zeros where
-            not converged. Returned without gradient.
-    """
-
-    R: torch.Tensor
-    t: torch.Tensor
-    cost: torch.Tensor
-    converged: torch.Tensor
-    covariance: torch.Tensor
-
-
-class _Problem(NamedTuple):
-    """A batch of sanitised problems: inputs ``(B, M, 3)``, ``(B, M, 2)``, weights ``(B, M, 2)``, ``K (B, 3, 3)``."""
-
-    x3d: torch.Tensor
-    x2d: torch.Tensor
-    weight: torch.Tensor
-    K: torch.Tensor
-
-    def where(self, mask: torch.Tensor, other: "_Problem") -> "_Problem":
-        """Per problem, ``self`` where ``mask`` ``(B,)`` else ``other``."""
-        return _Problem(*(torch.where(mask.view((-1,) + (1,) * (a.dim() - 1)), a, b) for a, b in zip(self, other)))
-
-    def detach(self) -> "_Problem":
-        return _Problem(*(a.detach() for a in self))
 
 
 class _Prepared(NamedTuple):
@@ -91,7 +57,7 @@ class _Prepared(NamedTuple):
         residual_count: number of weighted residuals per problem ``(B,)``.
     """
 
-    problem: _Problem
+    problem: PnPProblem
     valid: torch.Tensor
     R_init: torch.Tensor
     t_init: torch.Tensor
@@ -151,14 +117,14 @@ def _check_inputs(x3d: object, x2d: object, weight: object, K: object, R0: objec
 # ----------------------------------------------------------------------------- degeneracy
 
 
-def _dummy_problem(B: int, M: int, like: torch.Tensor) -> tuple[_Problem, torch.Tensor, torch.Tensor]:
+def _dummy_problem(B: int, M: int, like: torch.Tensor) -> tuple[PnPProblem, torch.Tensor, torch.Tensor]:
     """A well-posed, noise-free problem solved by ``R = I, t = (0, 0, 1)``, stand-in for degenerate ones."""
     a = torch.arange(M, dtype=like.dtype, device=like.device) * (2 * math.pi / max(M, 1))
     X = 0.1 * torch.stack([a.cos(), a.sin(), (2 * a).cos()], -1)
     x = X[:, :2] / (X[:, 2:] + 1)
     eye = torch.eye(3, dtype=like.dtype, device=like.device).expand(B, 3, 3)
     t = torch.tensor([0.0, 0.0, 1.0], dtype=like.dtype, device=like.device).expand(B, 3)
-    problem = _Problem(X.expand(B, M, 3), x.expand(B, M, 2), torch.ones_like(x).expand(B, M, 2), eye)
+    problem = PnPProblem(X.expand(B, M, 3), x.expand(B, M, 2), torch.ones_like(x).expand(B, M, 2), eye)
     return problem, eye, t
 
 
@@ -183,12 +149,12 @@ def _usable_points(weight: torch.Tensor) -> torch.Tensor:
     return (w > WEIGHT_EPS * w.amax(-1, keepdim=True)) & (w > 0)
 
 
-def _in_front(problem: _Problem, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+def _in_front(problem: PnPProblem, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``(B, M)`` bool: positive projective depth ``(K (R X + t))_z``."""
     return (transform_points(R, t, problem.x3d) @ problem.K.transpose(1, 2))[..., 2] > 0
 
 
-def _drop_points(problem: _Problem, keep: torch.Tensor) -> _Problem:
+def _drop_points(problem: PnPProblem, keep: torch.Tensor) -> PnPProblem:
     """Zero the weight of points not in ``keep`` ``(B, M)`` and move them to the kept centroid.
 
     A zero-weight point does not change the optimum; moving it keeps its (unused) residual and
@@ -197,7 +163,7 @@ def _drop_points(problem: _Problem, keep: torch.Tensor) -> _Problem:
     k = keep.to(problem.x3d.dtype)
     centre = (k[..., None] * problem.x3d).sum(1) / k.sum(1).clamp_min(1)[:, None]
     kk = keep[..., None]
-    return _Problem(
+    return PnPProblem(
         torch.where(kk, problem.x3d, centre[:, None].detach()),
         torch.where(kk, problem.x2d, torch.zeros_like(problem.x2d)),
         torch.where(kk, problem.weight, torch.zeros_like(problem.weight)),
@@ -206,18 +172,18 @@ def _drop_points(problem: _Problem, keep: torch.Tensor) -> _Problem:
 
 
 def _epnp_start(
-    problem: _Problem, usable: torch.Tensor, valid: torch.Tensor, R_other: torch.Tensor, t_other: torch.Tensor
+    problem: PnPProblem, usable: torch.Tensor, valid: torch.Tensor, R_other: torch.Tensor, t_other: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Weighted EPnP on the valid problems (gathered), ``R_other, t_other`` for the others."""
     idx = valid.nonzero().squeeze(1)
     if idx.numel() == 0:
         return R_other, t_other
-    subset = _Problem(*(v.index_select(0, idx) for v in _drop_points(problem, usable)))
+    subset = PnPProblem(*(v.index_select(0, idx) for v in _drop_points(problem, usable)))
     R, t = weighted_epnp(*subset)
     return R_other.index_copy(0, idx, R), t_other.index_copy(0, idx, t)
 
 
-def _prepare(raw: _Problem, R0: torch.Tensor | None, t0: torch.Tensor | None) -> _Prepared:
+def _prepare(raw: PnPProblem, R0: torch.Tensor | None, t0: torch.Tensor | None) -> _Prepared:
     """Detect degenerate problems, sanitise the inputs and compute the starting poses."""
     B, M = raw.x3d.shape[:2]
     dummy, R_dummy, t_dummy = _dummy_problem(B, M, raw.x3d)
@@ -274,27 +240,16 @@ def _covariance(A: torch.Tensor, cost: torch.Tensor, residual_count: torch.Tenso
     return torch.where(ok[:, None, None], variance[:, None, None] * inv, torch.zeros_like(A))
 
 
-def _solve_native(
-    prep: _Prepared, backward: str, max_iters: int, tol: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Levenberg-Marquardt from the starting poses; differentiable iterates when unrolling."""
-    problem = prep.problem if backward == "unroll" else prep.problem.detach()
-    with torch.set_grad_enabled(backward == "unroll" and torch.is_grad_enabled()):
-        lm = levenberg_marquardt(*problem, prep.R_init, prep.t_init, prep.valid, max_iters, tol)
-    return lm.R, lm.t, lm.converged
-
-
-def _finalise(
-    prep: _Prepared, R: torch.Tensor, t: torch.Tensor, solver_converged: torch.Tensor, implicit: bool, tol: float
-) -> PnPResult:
+def _finalise(prep: _Prepared, solution: Solution, tol: float) -> PnPResult:
     """Check the optimum, attach the gradients and assemble the result.
 
-    With ``implicit``, the returned pose is ``retract((R, t), -H^-1 g(inputs))`` where ``H`` is
-    the exact Hessian at ``(R, t)`` held constant and ``g`` the objective's gradient as a
-    function of the inputs: its value is one Newton step from the optimum and its derivative
-    is exactly the implicit-function-theorem derivative ``-H^-1 dg/dinputs``.
+    Unless the ``solution`` carries its own gradient, the returned pose is
+    ``retract((R, t), -H^-1 g(inputs))`` where ``H`` is the exact Hessian at ``(R, t)`` held
+    constant and ``g`` the objective's gradient as a function of the inputs: its value is one
+    Newton step from the optimum and its derivative is exactly the implicit-function-theorem
+    derivative ``-H^-1 dg/dinputs``.
     """
-    problem = prep.problem
+    problem, R, t = prep.problem, solution.R, solution.t
     with torch.no_grad():
         fixed = problem.detach()
         lin = linearise(*fixed, R.detach(), t.detach())
@@ -302,9 +257,9 @@ def _finalise(
         H = exact_hessian(lin, A)
         newton, solved = spd_solve(H, -g)
         stationary = solved & (step_size(newton, point_distance(fixed.x3d, R, t)) <= _stationary_tol(tol, A.dtype))
-        converged = prep.valid & solver_converged & _hessian_is_definite(H, A) & stationary
+        converged = prep.valid & solution.converged & _hessian_is_definite(H, A) & stationary
     graded = problem.where(converged, problem.detach())
-    if implicit:
+    if not solution.differentiable:
         needs_grad = torch.is_grad_enabled() and any(v.requires_grad for v in problem)
         g_inputs = gradient(linearise(*graded, R.detach(), t.detach())) if needs_grad else g
         eye = torch.eye(6, dtype=H.dtype, device=H.device)
@@ -346,9 +301,10 @@ def weighted_pnp(
         K: intrinsics ``(B, 3, 3)`` or one ``(3, 3)`` for the whole batch.
         R0: optional starting rotations ``(B, 3, 3)``; with ``t0``, replaces the weighted EPnP start.
         t0: optional starting translations ``(B, 3)``.
-        backend: ``"native"`` or ``"theseus"`` (needs the optional ``theseus-ai`` package).
-        backward: ``"implicit"`` (implicit function theorem, exact Hessian) or ``"unroll"``
-            (differentiate the iterations).
+        backend: a name in :data:`BACKENDS`: ``"native"`` or ``"theseus"`` (needs the optional
+            ``theseus-ai`` package).
+        backward: ``"implicit"`` (implicit function theorem: the exact Hessian for ``"native"``,
+            theseus' own for ``"theseus"``) or ``"unroll"`` (differentiate the iterations).
         max_iters: Levenberg-Marquardt iteration cap.
         tol: scale-free step tolerance; ``None`` for :func:`default_tol` of the dtype.
 
@@ -365,22 +321,16 @@ def weighted_pnp(
     _check_options(backend, backward, max_iters, tol)
     x3d, x2d, weight, K, R0, t0 = _check_inputs(x3d, x2d, weight, K, R0, t0)
     tol = default_tol(x3d.dtype) if tol is None else float(tol)
-    prep = _prepare(_Problem(x3d, x2d, weight, K), R0, t0)
-    if backend == "theseus":
-        from .theseus_backend import solve_theseus
-
-        R, t, solver_converged = solve_theseus(
-            prep.problem, prep.R_init, prep.t_init, prep.valid, backward, max_iters, tol
-        )
-        return _finalise(prep, R, t, solver_converged, implicit=False, tol=tol)
-    R, t, solver_converged = _solve_native(prep, backward, max_iters, tol)
-    return _finalise(prep, R, t, solver_converged, implicit=backward == "implicit", tol=tol)
+    prep = _prepare(PnPProblem(x3d, x2d, weight, K), R0, t0)
+    options = SolverOptions(backward, max_iters, tol)
+    solution = BACKENDS[backend](prep.problem, prep.R_init, prep.t_init, prep.valid, options)
+    return _finalise(prep, solution, tol)
 
 
 def _check_options(backend: str, backward: str, max_iters: int, tol: float | None) -> None:
     """Raise ``ValueError`` naming the option that is out of range."""
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {backend!r}")
     if backward not in BACKWARD_MODES:
         raise ValueError(f"backward must be one of {BACKWARD_MODES}, got {backward!r}")
     if isinstance(max_iters, bool) or not isinstance(max_iters, int) or max_iters < 1:
@@ -393,7 +343,7 @@ class WeightedPnP(nn.Module):
     """``nn.Module`` around :func:`weighted_pnp` with fixed solver options.
 
     Args:
-        backend: ``"native"`` or ``"theseus"``.
+        backend: a name in :data:`BACKENDS`.
         backward: ``"implicit"`` or ``"unroll"``.
         max_iters: Levenberg-Marquardt iteration cap.
         tol: scale-free step tolerance (``None``: per-dtype default).

@@ -4,7 +4,7 @@ The objective of one problem is
 
     f(R, t) = sum_m sum_c w_mc^2 * r_mc^2,    r_m = proj(K, R X_m + t) - x_m,
 
-with ``proj(K, p) = (K p)[:2] / (K p)[2]`` (``e2e_segpose.geometry.project``). Poses are
+with ``proj(K, p) = (K p)[:2] / (K p)[2]`` (:func:`.camera.project`). Poses are
 perturbed on the left, on the camera-frame points: ``p -> Exp(omega) p + v``, i.e.
 ``R -> Exp(omega) R`` and ``t -> Exp(omega) t + v``, with the tangent ordered
 ``xi = [omega, v]`` (``(..., 6)``). All derivatives below are taken with respect to ``xi`` at
@@ -27,7 +27,8 @@ from typing import NamedTuple
 
 import torch
 
-from e2e_segpose.geometry import axis_angle_to_rotation_matrix, transform_points
+from .camera import transform_points
+from .so3 import axis_angle_to_rotation_matrix
 
 __all__ = [
     "Linearisation",
@@ -117,7 +118,7 @@ def weighted_cost(
     """The objective ``sum w^2 ||proj(K, R X + t) - x2d||^2`` per problem, ``(B,)``.
 
     The projection is ``[X, 1] @ (K [R | t])^T`` followed by the division by depth, one batched
-    matmul (the same map as ``e2e_segpose.geometry.project_points``, fused for the solver's
+    matmul (the same map as :func:`.camera.project_points`, fused for the solver's
     inner loop).
 
     Args:

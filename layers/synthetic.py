@@ -4,18 +4,20 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
 import torch
 
-from e2e_segpose.geometry import intrinsics_matrix, project_points, random_rotation
+from .camera import project_points
+from .so3 import axis_angle_to_rotation_matrix
 
-__all__ = ["PnPProblems", "random_pnp_problems", "LINEMOD_K"]
+__all__ = ["SyntheticProblems", "random_pnp_problems", "LINEMOD_K"]
 
-LINEMOD_K = intrinsics_matrix(572.4114, 573.57043, 325.2611, 242.04899)
+LINEMOD_K = torch.tensor(
+    [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], dtype=torch.float64
+)
 """The Occluded-LINEMOD camera ``(3, 3)``."""
 
 
-class PnPProblems(NamedTuple):
+class SyntheticProblems(NamedTuple):
     """A batch of problems and the poses that generated them.
 
     Attributes:
@@ -31,27 +33,48 @@ class PnPProblems(NamedTuple):
     t: torch.Tensor
 
 
+def _random_rotations(generator: torch.Generator, batch: int) -> torch.Tensor:
+    """Rotations ``(batch, 3, 3)`` float64 drawn uniformly from SO(3) (unit quaternions from a 4D Gaussian)."""
+    q = torch.randn(batch, 4, generator=generator, dtype=torch.float64)
+    v = q[:, 1:]
+    s = v.norm(dim=-1, keepdim=True)
+    return axis_angle_to_rotation_matrix(2 * torch.atan2(s, q[:, :1]) * v / s)
+
+
 def random_pnp_problems(
-    rng: np.random.Generator,
     batch: int,
     keypoints: int = 8,
     candidates: int = 1,
     noise_px: float = 1.0,
     half_size: float = 0.08,
     dtype: torch.dtype = torch.float64,
-) -> PnPProblems:
+    seed: int = 0,
+) -> SyntheticProblems:
     """Random objects in front of the LINEMOD camera, observed with Gaussian pixel noise.
 
     Each problem has ``keypoints`` object points drawn in a cube of half side ``half_size``
     metres, each observed ``candidates`` times with independent noise (as the paper's B-n
     fusion keeps n predictions per keypoint), so ``M = keypoints * candidates``. Rotations are
     uniform, translations put the object 0.6 to 1.2 m away within the field of view, and
-    weights are uniform in [0.5, 1.5].
+    weights are uniform in [0.5, 1.5]. Everything is drawn in float64 from a CPU
+    ``torch.Generator`` seeded with ``seed`` (the same arguments give the same problems), then
+    cast to ``dtype``.
+
+    Raises:
+        ValueError: when ``seed`` is not an int.
     """
-    R = np.array([random_rotation(rng) for _ in range(batch)]).reshape(batch, 3, 3)
-    t = np.stack([rng.uniform(-0.1, 0.1, batch), rng.uniform(-0.08, 0.08, batch), rng.uniform(0.6, 1.2, batch)], -1)
-    X = np.repeat(rng.uniform(-half_size, half_size, (batch, keypoints, 3)), candidates, axis=1)
-    K = np.broadcast_to(LINEMOD_K, (batch, 3, 3))
-    x = project_points(X, K, R, t) + noise_px * rng.standard_normal((batch, keypoints * candidates, 2))
-    w = rng.uniform(0.5, 1.5, (batch, keypoints * candidates))
-    return PnPProblems(*(torch.tensor(np.array(a), dtype=dtype) for a in (X, x, w, K, R, t)))
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an int, got {type(seed).__name__}")
+    generator = torch.Generator().manual_seed(seed)
+
+    def uniform(low: float, high: float, *shape: int) -> torch.Tensor:
+        return low + (high - low) * torch.rand(shape, generator=generator, dtype=torch.float64)
+
+    M = keypoints * candidates
+    R = _random_rotations(generator, batch)
+    t = torch.stack([uniform(-0.1, 0.1, batch), uniform(-0.08, 0.08, batch), uniform(0.6, 1.2, batch)], -1)
+    X = uniform(-half_size, half_size, batch, keypoints, 3).repeat_interleave(candidates, dim=1)
+    K = LINEMOD_K.expand(batch, 3, 3).clone()
+    x = project_points(X, K, R, t) + noise_px * torch.randn(batch, M, 2, generator=generator, dtype=torch.float64)
+    w = uniform(0.5, 1.5, batch, M)
+    return SyntheticProblems(*(a.to(dtype) for a in (X, x, w, K, R, t)))

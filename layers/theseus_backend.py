@@ -14,14 +14,12 @@ torchlie torchkin semantic-version``); it is imported on first use.
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import Any, Sequence
 
 import torch
 
-from e2e_segpose.geometry import project_points
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .pnp import _Problem
+from .camera import project_points
+from .types import PnPProblem, Solution, SolverOptions
 
 __all__ = ["solve_theseus", "import_theseus"]
 
@@ -69,21 +67,16 @@ def _layer(points: int, dtype: torch.dtype, max_iters: int, tol: float) -> Any:
 
 
 def solve_theseus(
-    problem: "_Problem",
-    R: torch.Tensor,
-    t: torch.Tensor,
-    active: torch.Tensor,
-    backward: str,
-    max_iters: int,
-    tol: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Solve the batch with theseus from ``(R (B, 3, 3), t (B, 3))``.
+    problem: PnPProblem, R: torch.Tensor, t: torch.Tensor, active: torch.Tensor, options: SolverOptions
+) -> Solution:
+    """The ``"theseus"`` backend (a :data:`~.types.Solver`): solve the batch from ``(R (B, 3, 3), t (B, 3))``.
 
-    ``tol`` is theseus' relative cost-change tolerance. Returns the (differentiable) ``R``,
-    ``t`` and a ``(B,)`` bool, theseus reported convergence (and the problem was ``active``).
+    ``options.tol`` is theseus' relative cost-change tolerance and ``options.backward`` its
+    backward mode. The solution is differentiable (by theseus); it is converged where theseus
+    reported convergence and the problem was ``active``.
     """
     th = import_theseus()
-    layer = _layer(problem.x3d.shape[1], problem.x3d.dtype, max_iters, tol).to(problem.x3d.device)
+    layer = _layer(problem.x3d.shape[1], problem.x3d.dtype, options.max_iters, options.tol).to(problem.x3d.device)
     inputs = {
         "pose": torch.cat([R, t[..., None]], -1).detach(),
         "x3d": problem.x3d,
@@ -92,8 +85,8 @@ def solve_theseus(
         "K": problem.K,
     }
     solution, info = layer.forward(
-        inputs, optimizer_kwargs={"backward_mode": backward, "damping": 1e-3, "adaptive_damping": True}
+        inputs, optimizer_kwargs={"backward_mode": options.backward, "damping": 1e-3, "adaptive_damping": True}
     )
     converged = torch.as_tensor(info.status == th.NonlinearOptimizerStatus.CONVERGED, device=active.device)
     pose = solution["pose"]
-    return pose[..., :3], pose[..., 3], converged & active
+    return Solution(pose[..., :3], pose[..., 3], converged & active, differentiable=True)

@@ -22,7 +22,6 @@ import importlib.util
 import os
 
 import cv2
-import numpy as np
 import pytest
 import torch
 
@@ -79,7 +78,7 @@ def _opencv_call(P):
 def test_bench_pnp(benchmark, batch, method):
     if method.startswith("theseus") and not HAS_THESEUS:
         pytest.skip("theseus-ai is not installed (optional extra)")
-    P = random_pnp_problems(np.random.default_rng(batch), batch, keypoints=8, candidates=10, noise_px=1.0)
+    P = random_pnp_problems(batch, keypoints=8, candidates=10, noise_px=1.0, seed=batch)
     benchmark.group = f"pnp-B{batch}"
     benchmark.extra_info["per_problem_us"] = None
     if method == "opencv-loop":

@@ -57,7 +57,7 @@ def _assert_degenerate_result(result, inputs, degenerate: torch.Tensor, R_fallba
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_each_degenerate_kind_is_flagged_without_nan(rng, kind):
-    P = random_pnp_problems(rng, 6, keypoints=8, noise_px=1.0)
+    P = random_pnp_problems(6, keypoints=8, noise_px=1.0)
     x3d, x2d, w, K = (v.clone() for v in (P.x3d, P.x2d, P.weight, P.K))
     rows = torch.tensor([1, 4])
     _corrupt(kind, x3d, x2d, w, K, rows, rng)
@@ -69,8 +69,8 @@ def test_each_degenerate_kind_is_flagged_without_nan(rng, kind):
     _assert_degenerate_result(result, inputs, degenerate, IDENTITY.expand(6, 3, 3), UNIT_Z.expand(6, 3))
 
 
-def test_degenerate_problems_return_the_given_initial_pose(rng):
-    P = random_pnp_problems(rng, 4, keypoints=8, noise_px=1.0)
+def test_degenerate_problems_return_the_given_initial_pose():
+    P = random_pnp_problems(4, keypoints=8, noise_px=1.0)
     w = P.weight.clone()
     w[2] = 0
     R0, t0 = P.R.clone(), P.t + 0.01
@@ -80,8 +80,8 @@ def test_degenerate_problems_return_the_given_initial_pose(rng):
     _assert_degenerate_result(result, inputs, degenerate, R0, t0)
 
 
-def test_points_behind_the_initial_camera_make_the_problem_degenerate(rng):
-    P = random_pnp_problems(rng, 3, keypoints=8, noise_px=1.0)
+def test_points_behind_the_initial_camera_make_the_problem_degenerate():
+    P = random_pnp_problems(3, keypoints=8, noise_px=1.0)
     t0 = P.t.clone()
     t0[1] = torch.tensor([0.0, 0.0, -1.0], dtype=F64)  # every point behind the camera
     inputs = [v.clone().requires_grad_() for v in (P.x3d, P.x2d, P.weight, P.K)]
@@ -90,8 +90,8 @@ def test_points_behind_the_initial_camera_make_the_problem_degenerate(rng):
     _assert_degenerate_result(result, inputs, torch.tensor([False, True, False]), P.R, t0)
 
 
-def test_non_finite_initial_pose_falls_back_to_the_identity(rng):
-    P = random_pnp_problems(rng, 2, keypoints=8, noise_px=1.0)
+def test_non_finite_initial_pose_falls_back_to_the_identity():
+    P = random_pnp_problems(2, keypoints=8, noise_px=1.0)
     R0 = P.R.clone()
     R0[0, 0, 0] = float("nan")
     inputs = [v.clone().requires_grad_() for v in (P.x3d, P.x2d, P.weight, P.K)]
@@ -101,8 +101,8 @@ def test_non_finite_initial_pose_falls_back_to_the_identity(rng):
     _assert_degenerate_result(result, inputs, degenerate, IDENTITY.expand(2, 3, 3), UNIT_Z.expand(2, 3))
 
 
-def test_too_few_correspondences_in_the_whole_batch(rng):
-    P = random_pnp_problems(rng, 3, keypoints=3, noise_px=1.0)
+def test_too_few_correspondences_in_the_whole_batch():
+    P = random_pnp_problems(3, keypoints=3, noise_px=1.0)
     inputs = [v.clone().requires_grad_() for v in (P.x3d, P.x2d, P.weight, P.K)]
     result = weighted_pnp(*inputs)
     degenerate = torch.ones(3, dtype=torch.bool)
@@ -112,7 +112,7 @@ def test_too_few_correspondences_in_the_whole_batch(rng):
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_random_degenerate_batch_of_ten_thousand_problems(rng, dtype):
     B = 10_000
-    P = random_pnp_problems(rng, B, keypoints=8, noise_px=1.0, dtype=dtype)
+    P = random_pnp_problems(B, keypoints=8, noise_px=1.0, dtype=dtype)
     x3d, x2d, w, K = (v.clone() for v in (P.x3d, P.x2d, P.weight, P.K))
     kind = torch.from_numpy(rng.integers(0, len(KINDS) + 1, B))  # the last value: left healthy
     for k, name in enumerate(KINDS):
@@ -125,8 +125,8 @@ def test_random_degenerate_batch_of_ten_thousand_problems(rng, dtype):
     _assert_degenerate_result(result, inputs, ~healthy, R_fallback, t_fallback)
 
 
-def test_empty_batch(rng):
-    P = random_pnp_problems(rng, 0, keypoints=8)
+def test_empty_batch():
+    P = random_pnp_problems(0, keypoints=8)
     result = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     assert result.R.shape == (0, 3, 3) and result.covariance.shape == (0, 6, 6)
 
@@ -148,8 +148,8 @@ def test_empty_batch(rng):
         ("R0 and t0", lambda P: {"R0": P.R}),
     ],
 )
-def test_wrong_shapes_and_dtypes_raise_value_error_naming_the_argument(rng, name, replace):
-    P = random_pnp_problems(rng, 3, keypoints=8)
+def test_wrong_shapes_and_dtypes_raise_value_error_naming_the_argument(name, replace):
+    P = random_pnp_problems(3, keypoints=8)
     args = {"x3d": P.x3d, "x2d": P.x2d, "weight": P.weight, "K": P.K, **replace(P)}
     with pytest.raises(ValueError, match=f"^{name}"):
         weighted_pnp(**args)

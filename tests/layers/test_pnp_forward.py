@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from e2e_segpose.geometry import axis_angle_to_rotation_matrix, project_points
-from e2e_segpose.layers import PnPResult, WeightedPnP, weighted_pnp
+from e2e_segpose.layers import BACKENDS, PnPResult, WeightedPnP, weighted_pnp
+from e2e_segpose.layers.camera import project_points
+from e2e_segpose.layers.lm import solve_native
 from e2e_segpose.layers.reprojection import weighted_cost
+from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
 from e2e_segpose.layers.synthetic import random_pnp_problems
 
 F64 = torch.float64
@@ -17,8 +19,8 @@ F64 = torch.float64
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("keypoints,candidates", [(5, 1), (8, 1), (8, 10), (50, 1)])
-def test_known_pose_is_recovered_from_noise_free_points(rng, dtype, keypoints, candidates):
-    P = random_pnp_problems(rng, 32, keypoints=keypoints, candidates=candidates, noise_px=0.0, dtype=dtype)
+def test_known_pose_is_recovered_from_noise_free_points(dtype, keypoints, candidates):
+    P = random_pnp_problems(32, keypoints=keypoints, candidates=candidates, noise_px=0.0, dtype=dtype)
     res = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     assert isinstance(res, PnPResult) and res.converged.all()
     atol = 1e-10 if dtype == torch.float64 else 2e-4
@@ -27,8 +29,8 @@ def test_known_pose_is_recovered_from_noise_free_points(rng, dtype, keypoints, c
     assert res.cost.max() < (1e-16 if dtype == torch.float64 else 1e-4) * P.x3d.shape[1]
 
 
-def test_noisy_solution_is_a_stationary_minimum_near_the_truth(rng):
-    P = random_pnp_problems(rng, 64, keypoints=8, candidates=10, noise_px=1.0)
+def test_noisy_solution_is_a_stationary_minimum_near_the_truth():
+    P = random_pnp_problems(64, keypoints=8, candidates=10, noise_px=1.0)
     res = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     assert res.converged.all()
     assert (res.R - P.R).abs().amax() < 0.1 and (res.t - P.t).abs().amax() < 0.05
@@ -42,8 +44,8 @@ def test_noisy_solution_is_a_stationary_minimum_near_the_truth(rng):
         assert (weighted_cost(P.x3d, P.x2d, w, P.K, dR @ res.R, t2) > res.cost).all()
 
 
-def test_global_weight_scale_leaves_the_pose_unchanged(rng):
-    P = random_pnp_problems(rng, 16, keypoints=8, candidates=10, noise_px=2.0)
+def test_global_weight_scale_leaves_the_pose_unchanged():
+    P = random_pnp_problems(16, keypoints=8, candidates=10, noise_px=2.0)
     base = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     scale = torch.tensor([1e-3, 0.5, 7.0, 1e3], dtype=F64).repeat(4)
     scaled = weighted_pnp(P.x3d, P.x2d, P.weight * scale[:, None], P.K)
@@ -54,17 +56,17 @@ def test_global_weight_scale_leaves_the_pose_unchanged(rng):
     torch.testing.assert_close(scaled.covariance, base.covariance, rtol=1e-6, atol=1e-18)
 
 
-def test_per_coordinate_weights_and_shared_camera_match_the_expanded_forms(rng):
-    P = random_pnp_problems(rng, 8, keypoints=10, noise_px=1.0)
+def test_per_coordinate_weights_and_shared_camera_match_the_expanded_forms():
+    P = random_pnp_problems(8, keypoints=10, noise_px=1.0)
     a = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     b = weighted_pnp(P.x3d, P.x2d, P.weight[..., None].expand(-1, -1, 2), P.K[0])
     for x, y in zip(a, b):
         torch.testing.assert_close(x, y)
 
 
-def test_weights_select_the_inliers(rng):
+def test_weights_select_the_inliers():
     """Gross outliers with zero weight do not change the solution of the inliers."""
-    P = random_pnp_problems(rng, 8, keypoints=12, noise_px=0.5)
+    P = random_pnp_problems(8, keypoints=12, noise_px=0.5)
     clean = weighted_pnp(P.x3d[:, 4:], P.x2d[:, 4:], P.weight[:, 4:], P.K)
     x2d = P.x2d.clone()
     x2d[:, :4] += 300.0
@@ -75,8 +77,8 @@ def test_weights_select_the_inliers(rng):
     torch.testing.assert_close(dirty.cost, clean.cost, rtol=1e-9, atol=0)
 
 
-def test_given_initial_pose_is_used_and_refined(rng):
-    P = random_pnp_problems(rng, 8, keypoints=8, noise_px=0.0)
+def test_given_initial_pose_is_used_and_refined():
+    P = random_pnp_problems(8, keypoints=8, noise_px=0.0)
     xi = torch.full((8, 3), 0.05, dtype=F64)
     R0 = axis_angle_to_rotation_matrix(xi) @ P.R
     res = weighted_pnp(P.x3d, P.x2d, P.weight, P.K, R0, P.t + 0.02)
@@ -84,8 +86,8 @@ def test_given_initial_pose_is_used_and_refined(rng):
     torch.testing.assert_close(res.R, P.R, rtol=0, atol=1e-10)
 
 
-def test_general_camera_with_skew(rng):
-    P = random_pnp_problems(rng, 8, keypoints=10, noise_px=0.0)
+def test_general_camera_with_skew():
+    P = random_pnp_problems(8, keypoints=10, noise_px=0.0)
     K = P.K.clone()
     K[:, 0, 1] = 3.0
     x2d = project_points(P.x3d, K, P.R, P.t)
@@ -94,8 +96,8 @@ def test_general_camera_with_skew(rng):
     torch.testing.assert_close(res.R, P.R, rtol=0, atol=1e-10)
 
 
-def test_covariance_is_the_scaled_inverse_gauss_newton_hessian(rng):
-    P = random_pnp_problems(rng, 3, keypoints=8, noise_px=1.5)
+def test_covariance_is_the_scaled_inverse_gauss_newton_hessian():
+    P = random_pnp_problems(3, keypoints=8, noise_px=1.5)
     res = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     for b in range(3):
 
@@ -107,7 +109,11 @@ def test_covariance_is_the_scaled_inverse_gauss_newton_hessian(rng):
         J = torch.func.jacrev(residuals)(torch.zeros(6, dtype=F64))
         sigma2 = residuals(torch.zeros(6, dtype=F64)).square().sum() / (2 * 8 - 6)
         expected = sigma2 * torch.linalg.inv(J.T @ J)
-        torch.testing.assert_close(res.covariance[b], expected, rtol=1e-8, atol=1e-20)
+        # the layer takes A at the solver's pose, one Newton step from the returned one (a step
+        # of up to ~sqrt(eps)): compare in units of the standard deviations
+        std = expected.diagonal().sqrt()
+        unit = std[:, None] * std
+        torch.testing.assert_close(res.covariance[b] / unit, expected / unit, rtol=0, atol=1e-7)
         assert torch.linalg.eigvalsh(res.covariance[b]).min() > 0
 
 
@@ -134,8 +140,8 @@ def _opencv_costs(P, guess_R=None, guess_t=None) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("keypoints,candidates,noise", [(8, 10, 1.0), (8, 10, 3.0), (20, 1, 1.0), (40, 1, 2.0)])
-def test_forward_matches_opencv_iterative_from_its_own_start(rng, keypoints, candidates, noise):
-    P = random_pnp_problems(rng, 100, keypoints=keypoints, candidates=candidates, noise_px=noise)
+def test_forward_matches_opencv_iterative_from_its_own_start(keypoints, candidates, noise):
+    P = random_pnp_problems(100, keypoints=keypoints, candidates=candidates, noise_px=noise)
     res = weighted_pnp(P.x3d, P.x2d, torch.ones_like(P.weight), P.K)
     assert res.converged.all()
     reference = _opencv_costs(P)
@@ -144,7 +150,7 @@ def test_forward_matches_opencv_iterative_from_its_own_start(rng, keypoints, can
 
 def test_forward_matches_opencv_iterative_from_the_same_start(rng):
     """Few noisy points (several local minima): both refine the same start; ours ends no higher."""
-    P = random_pnp_problems(rng, 100, keypoints=6, noise_px=2.0)
+    P = random_pnp_problems(100, keypoints=6, noise_px=2.0)
     ones = torch.ones_like(P.weight)
     xi = 0.05 * torch.from_numpy(rng.standard_normal((100, 3)))
     R0, t0 = axis_angle_to_rotation_matrix(xi) @ P.R, P.t + 0.01
@@ -154,8 +160,8 @@ def test_forward_matches_opencv_iterative_from_the_same_start(rng):
     assert (res.cost <= reference * (1 + 1e-6)).all(), (res.cost / reference - 1).max()
 
 
-def test_module_and_function_agree_and_options_are_checked(rng):
-    P = random_pnp_problems(rng, 4, keypoints=8, noise_px=1.0)
+def test_module_and_function_agree_and_options_are_checked():
+    P = random_pnp_problems(4, keypoints=8, noise_px=1.0)
     layer = WeightedPnP(max_iters=30, tol=1e-9)
     assert "max_iters=30" in repr(layer)
     a = layer(P.x3d, P.x2d, P.weight, P.K)
@@ -174,8 +180,21 @@ def test_module_and_function_agree_and_options_are_checked(rng):
             weighted_pnp(P.x3d, P.x2d, P.weight, P.K, **kwargs)
 
 
-def test_float32_agrees_with_float64(rng):
-    P = random_pnp_problems(rng, 32, keypoints=8, candidates=10, noise_px=1.0)
+def test_the_backend_is_looked_up_in_the_table(monkeypatch):
+    P = random_pnp_problems(4, keypoints=8, noise_px=1.0)
+    calls = []
+
+    def recording(problem, R, t, active, options):
+        calls.append((problem.weight.shape, options))
+        return solve_native(problem, R, t, active, options)
+
+    monkeypatch.setitem(BACKENDS, "native", recording)
+    assert weighted_pnp(P.x3d, P.x2d, P.weight, P.K, max_iters=20).converged.all()
+    assert calls == [((4, 8, 2), ("implicit", 20, 1e-10))]
+
+
+def test_float32_agrees_with_float64():
+    P = random_pnp_problems(32, keypoints=8, candidates=10, noise_px=1.0)
     a = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     b = weighted_pnp(*(v.float() for v in (P.x3d, P.x2d, P.weight, P.K)))
     assert b.R.dtype == torch.float32 and b.converged.all()

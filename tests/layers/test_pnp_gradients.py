@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from e2e_segpose.geometry import project_points
 from e2e_segpose.layers import weighted_pnp
+from e2e_segpose.layers.camera import project_points
 from e2e_segpose.layers.synthetic import random_pnp_problems
 
 TIGHT = {"tol": 1e-14, "max_iters": 100}
@@ -22,9 +22,9 @@ def _probe_loss(result, gR: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return (result.R * gR).sum() + (result.t * gt).sum()
 
 
-def test_gradcheck_of_the_whole_layer_on_noisy_problems(rng):
+def test_gradcheck_of_the_whole_layer_on_noisy_problems():
     """float64 gradcheck of R, t and cost w.r.t. x3d, x2d, weight and K (residuals are non-zero)."""
-    P = random_pnp_problems(rng, 2, keypoints=6, noise_px=2.0)
+    P = random_pnp_problems(2, keypoints=6, noise_px=2.0)
     inputs = _inputs(P)
 
     def layer(*args: torch.Tensor):
@@ -36,13 +36,14 @@ def test_gradcheck_of_the_whole_layer_on_noisy_problems(rng):
 
 
 @pytest.mark.parametrize("weight_shape", ["per point", "per coordinate"])
-def test_gradients_match_central_differences_of_resolved_problems(rng, weight_shape):
-    P = random_pnp_problems(rng, 3, keypoints=8, noise_px=2.0)
+def test_gradients_match_central_differences_of_resolved_problems(weight_shape):
+    P = random_pnp_problems(3, keypoints=8, noise_px=2.0)
     if weight_shape == "per coordinate":
         P = P._replace(weight=P.weight[..., None] * torch.tensor([1.0, 0.6], dtype=torch.float64))
     inputs = _inputs(P)
     g = torch.Generator().manual_seed(3)
-    gR, gt = torch.randn(3, 3, 3, generator=g, dtype=torch.float64), torch.randn(3, 3, generator=g, dtype=torch.float64)
+    gR = torch.randn(3, 3, 3, generator=g, dtype=torch.float64)
+    gt = torch.randn(3, 3, generator=g, dtype=torch.float64)
     result = weighted_pnp(*inputs, **TIGHT)
     assert result.converged.all()
     grads = torch.autograd.grad(_probe_loss(result, gR, gt), inputs)
@@ -61,10 +62,11 @@ def test_gradients_match_central_differences_of_resolved_problems(rng, weight_sh
         assert abs(numeric - analytic) <= 1e-6 * abs(analytic), (name, numeric, analytic)
 
 
-def test_implicit_and_unrolled_gradients_agree(rng):
-    P = random_pnp_problems(rng, 4, keypoints=8, candidates=2, noise_px=2.0)
+def test_implicit_and_unrolled_gradients_agree():
+    P = random_pnp_problems(4, keypoints=8, candidates=2, noise_px=2.0)
     g = torch.Generator().manual_seed(5)
-    gR, gt = torch.randn(4, 3, 3, generator=g, dtype=torch.float64), torch.randn(4, 3, generator=g, dtype=torch.float64)
+    gR = torch.randn(4, 3, 3, generator=g, dtype=torch.float64)
+    gt = torch.randn(4, 3, generator=g, dtype=torch.float64)
     grads = {}
     for mode in ("implicit", "unroll"):
         inputs = _inputs(P)
@@ -75,9 +77,9 @@ def test_implicit_and_unrolled_gradients_agree(rng):
         torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-6 * a.abs().max().item(), msg=name)
 
 
-def test_cost_gradient_is_the_partial_derivative_at_the_optimum(rng):
+def test_cost_gradient_is_the_partial_derivative_at_the_optimum():
     """Envelope theorem: d cost / d x2d = 2 w^2 (x2d - proj) at the solved pose."""
-    P = random_pnp_problems(rng, 3, keypoints=8, noise_px=2.0)
+    P = random_pnp_problems(3, keypoints=8, noise_px=2.0)
     x2d = P.x2d.clone().requires_grad_()
     result = weighted_pnp(P.x3d, x2d, P.weight, P.K, **TIGHT)
     (grad,) = torch.autograd.grad(result.cost.sum(), x2d)
@@ -85,10 +87,11 @@ def test_cost_gradient_is_the_partial_derivative_at_the_optimum(rng):
     torch.testing.assert_close(grad, expected.detach(), rtol=1e-7, atol=1e-9)
 
 
-def test_float32_gradients_are_close_to_float64(rng):
-    P = random_pnp_problems(rng, 8, keypoints=8, candidates=10, noise_px=1.0)
+def test_float32_gradients_are_close_to_float64():
+    P = random_pnp_problems(8, keypoints=8, candidates=10, noise_px=1.0)
     g = torch.Generator().manual_seed(7)
-    gR, gt = torch.randn(8, 3, 3, generator=g, dtype=torch.float64), torch.randn(8, 3, generator=g, dtype=torch.float64)
+    gR = torch.randn(8, 3, 3, generator=g, dtype=torch.float64)
+    gt = torch.randn(8, 3, generator=g, dtype=torch.float64)
     ref_inputs = _inputs(P)
     ref = torch.autograd.grad(_probe_loss(weighted_pnp(*ref_inputs), gR, gt), ref_inputs)
     inputs = [v.detach().float().requires_grad_() for v in ref_inputs]

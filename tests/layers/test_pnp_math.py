@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
-from e2e_segpose.geometry import axis_angle_to_rotation_matrix, project_points
+from e2e_segpose.layers.camera import project_points
 from e2e_segpose.layers.epnp import weighted_epnp
 from e2e_segpose.layers.reprojection import exact_hessian, gauss_newton_system, linearise, retract, weighted_cost
+from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
 from e2e_segpose.layers.synthetic import random_pnp_problems
 
 F64 = torch.float64
@@ -79,8 +79,8 @@ def test_retract_is_a_left_update_of_the_camera_points():
 
 @pytest.mark.parametrize("points", [5, 8, 80])
 @pytest.mark.parametrize("planar", [False, True])
-def test_epnp_recovers_the_pose_from_noise_free_points(rng, points, planar):
-    P = random_pnp_problems(rng, 64, keypoints=points, noise_px=0.0)
+def test_epnp_recovers_the_pose_from_noise_free_points(points, planar):
+    P = random_pnp_problems(64, keypoints=points, noise_px=0.0)
     x3d = P.x3d.clone()
     if planar:
         x3d[..., 2] = 0
@@ -92,8 +92,8 @@ def test_epnp_recovers_the_pose_from_noise_free_points(rng, points, planar):
     torch.testing.assert_close(t, P.t, rtol=0, atol=tol)
 
 
-def test_epnp_ignores_zero_weight_outliers(rng):
-    P = random_pnp_problems(rng, 16, keypoints=10, noise_px=0.0)
+def test_epnp_ignores_zero_weight_outliers():
+    P = random_pnp_problems(16, keypoints=10, noise_px=0.0)
     x2d = P.x2d.clone()
     x2d[:, :3] += 200.0  # gross outliers ...
     w = P.weight[..., None].expand(-1, -1, 2).clone()

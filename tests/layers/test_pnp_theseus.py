@@ -27,8 +27,8 @@ def _gradients(P, **options) -> tuple[torch.Tensor, ...]:
     return torch.autograd.grad(_probe(result), inputs)
 
 
-def test_theseus_forward_agrees_with_native(rng):
-    P = random_pnp_problems(rng, 16, keypoints=8, candidates=10, noise_px=2.0)
+def test_theseus_forward_agrees_with_native():
+    P = random_pnp_problems(16, keypoints=8, candidates=10, noise_px=2.0)
     native = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     reference = weighted_pnp(P.x3d, P.x2d, P.weight, P.K, backend="theseus", tol=1e-12, max_iters=100)
     assert native.converged.all() and reference.converged.all()
@@ -37,25 +37,25 @@ def test_theseus_forward_agrees_with_native(rng):
     torch.testing.assert_close(native.t, reference.t, rtol=0, atol=1e-8)
 
 
-def test_theseus_unrolled_gradients_agree_with_native_implicit(rng):
-    P = random_pnp_problems(rng, 4, keypoints=8, noise_px=3.0)
+def test_theseus_unrolled_gradients_agree_with_native_implicit():
+    P = random_pnp_problems(4, keypoints=8, noise_px=3.0)
     native = _gradients(P, tol=1e-14)
     reference = _gradients(P, backend="theseus", backward="unroll", tol=1e-12)
     for name, a, b in zip(NAMES, native, reference):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5 * a.abs().max().item(), msg=name)
 
 
-def test_native_gradients_are_exact_where_theseus_implicit_is_gauss_newton(rng):
+def test_native_gradients_are_exact_where_theseus_implicit_is_gauss_newton():
     """On noisy 8-point problems, theseus' implicit mode (Gauss-Newton Hessian) is visibly off."""
-    P = random_pnp_problems(rng, 4, keypoints=8, noise_px=3.0)
+    P = random_pnp_problems(4, keypoints=8, noise_px=3.0)
     exact = _gradients(P, tol=1e-14)
     approximate = _gradients(P, backend="theseus", tol=1e-12)
     relative = (approximate[1] - exact[1]).norm() / exact[1].norm()
     assert 1e-4 < relative < 0.5
 
 
-def test_theseus_backend_flags_degenerate_problems_without_nan(rng):
-    P = random_pnp_problems(rng, 4, keypoints=8, noise_px=1.0)
+def test_theseus_backend_flags_degenerate_problems_without_nan():
+    P = random_pnp_problems(4, keypoints=8, noise_px=1.0)
     w = P.weight.clone()
     w[1] = 0
     inputs = [v.clone().requires_grad_() for v in (P.x3d, P.x2d, w, P.K)]
