@@ -1,18 +1,20 @@
 """Model x dataset -> per-object REP-5px / ADD-0.1d tables for each fusion strategy, and timings.
 
-For every test image: resize it to the network input, run the network once (timed), then run
-each fusion strategy on the same output (timed). Estimates are matched to the ground-truth
-instances of the same object greedily, each ground-truth instance (in annotation order) taking
-the unused estimate with the lowest ADD (ADD-S for symmetric objects); a ground-truth instance
-left without an estimate counts as a failure. Instances of objects the network does not know
-are not evaluated. The errors are measured in the original image (its camera ``K``).
+For every test image: resize it to the network input, run the network once (timed,
+:func:`e2e_segpose.estimate.infer`), then score its output (:func:`e2e_segpose.estimate.score`):
+detect the instances once per fusion setting (timed) and run each strategy on them (each timed
+apart). Several settings (e.g. two keypoint-confidence thresholds) are scored on the same
+network output. Estimates are matched to the ground-truth instances of the same object
+greedily, each ground-truth instance (in annotation order) taking the unused estimate with the
+lowest ADD (ADD-S for symmetric objects); a ground-truth instance left without an estimate
+counts as a failure. Instances of objects the network does not know are not evaluated. The
+errors are measured in the original image (its camera ``K``).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,10 +25,11 @@ from tqdm import tqdm
 
 from e2e_segpose.data.resize import resize_sample
 from e2e_segpose.data.sample import Sample
-from e2e_segpose.data.targets import make_grid_targets
+from e2e_segpose.data.targets import GridTargets, make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.diagnostics import KeypointDiagnostics, write_keypoint_table
-from e2e_segpose.fusion import FusionConfig, PoseEstimate, estimate_poses, parse_strategy
+from e2e_segpose.estimate import Estimates, Inference, infer, score
+from e2e_segpose.fusion.types import FusionConfig, PoseEstimate, parse_strategy
 from e2e_segpose.metrics import (
     InstanceResult,
     evaluate_instance,
@@ -36,7 +39,7 @@ from e2e_segpose.metrics import (
     write_table_csv,
     write_table_markdown,
 )
-from e2e_segpose.model import SegPoseNet, SegPoseOutput
+from e2e_segpose.model import SegPoseNet
 from e2e_segpose.objects import ObjectModel
 
 __all__ = ["StrategyResults", "Evaluation", "evaluate", "match_estimates", "write_report", "DEFAULT_STRATEGIES"]
@@ -54,27 +57,48 @@ class StrategyResults:
 
     @property
     def fusion_ms_per_object(self) -> float:
-        """Fusion wall time per ground-truth object of the test images, milliseconds."""
+        """The strategy's own wall time (selection and PnP; instance detection excluded) per
+        ground-truth object of the test images, milliseconds."""
         return 1000.0 * self.fusion_seconds / max(len(self.results), 1)
 
 
 @dataclass
 class Evaluation:
-    """What :func:`evaluate` measured."""
+    """What :func:`evaluate` measured with one fusion setting."""
 
     objects: list[ObjectModel]
     strategies: dict[str, StrategyResults]
     network_ms: list[float] = field(default_factory=list)
+    detection_seconds: float = 0.0
     images: int = 0
     keypoints: KeypointDiagnostics | None = None
 
+    @property
+    def detection_ms_per_object(self) -> float:
+        """Instance detection (shared by the strategies) per ground-truth object, milliseconds."""
+        objects = len(next(iter(self.strategies.values())).results) if self.strategies else 0
+        return 1000.0 * self.detection_seconds / max(objects, 1)
 
-def _synchronise(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    def add(self, sample: Sample, inference: Inference, targets: GridTargets | None, estimates: Estimates) -> None:
+        """Add one test image: its network output, grid targets (None: none could be made) and
+        the scored estimates of this evaluation's setting."""
+        self.network_ms.append(inference.network_ms)
+        if self.keypoints is not None:
+            if targets is None:
+                self.keypoints.skipped += 1
+            else:
+                self.keypoints.add(inference.output, [targets])
+        self.detection_seconds += estimates.detection_seconds
+        for name, scores in self.strategies.items():
+            scores.fusion_seconds += estimates.seconds[name]
+            [poses] = estimates.poses[name]
+            scores.results.extend(match_estimates(sample, poses, self.objects))
+        self.images += 1
 
 
-def match_estimates(sample: Sample, estimates: Sequence[PoseEstimate], objects: Sequence[ObjectModel]) -> list[InstanceResult]:
+def match_estimates(
+    sample: Sample, estimates: Sequence[PoseEstimate], objects: Sequence[ObjectModel]
+) -> list[InstanceResult]:
     """Errors of every known ground-truth instance of ``sample`` against ``estimates`` (see module doc)."""
     by_id = {o.obj_id: o for o in objects}
     unused = list(estimates)
@@ -83,7 +107,11 @@ def match_estimates(sample: Sample, estimates: Sequence[PoseEstimate], objects: 
         model = by_id.get(inst.obj_id)
         if model is None:
             continue
-        candidates = [(evaluate_instance(model, inst.R, inst.t, sample.K, e.R, e.t), i) for i, e in enumerate(unused) if e.obj_id == inst.obj_id]
+        candidates = [
+            (evaluate_instance(model, inst.R, inst.t, sample.K, e.R, e.t), i)
+            for i, e in enumerate(unused)
+            if e.obj_id == inst.obj_id
+        ]
         if candidates:
             best, chosen = min(candidates, key=lambda pair: pair[0].add_m)
             del unused[chosen]
@@ -102,10 +130,10 @@ def evaluate(
     strategies: Sequence[str] = DEFAULT_STRATEGIES,
     device: torch.device | str = "cpu",
     seed: int = 0,
-    config: FusionConfig | None = None,
+    configs: Sequence[FusionConfig] = (FusionConfig(),),
     single_instance: bool = False,
-) -> Evaluation:
-    """Run ``model`` on every sample and score each fusion strategy.
+) -> list[Evaluation]:
+    """Run ``model`` once on every sample and score each fusion strategy under each setting.
 
     Args:
         model: network whose classes are ``objects`` in order.
@@ -115,57 +143,59 @@ def evaluate(
         strategies: fusion strategies (``parse_strategy`` names).
         device: where the network runs; fusion runs on the CPU.
         seed: RANSAC seed.
-        config: fusion thresholds (default: the authors').
+        configs: fusion settings (default: the authors'), all scored on the same network
+            outputs.
         single_instance: at most one instance per class (the authors' setting).
+
+    Returns:
+        One :class:`Evaluation` per config, in order.
     """
     names = [str(parse_strategy(s)) for s in strategies]
     if len(set(names)) != len(names):
         raise ValueError(f"strategies: duplicates in {list(strategies)}")
+    if not configs:
+        raise ValueError("configs: give at least one FusionConfig")
     device = torch.device(device)
     model = model.to(device).eval()
-    keypoints_3d = np.stack([o.keypoints for o in objects])
+    keypoints_3d = torch.from_numpy(np.stack([o.keypoints for o in objects]))
     obj_ids = [o.obj_id for o in objects]
-    diagnostics = KeypointDiagnostics(objects, input_size, (config or FusionConfig()).conf_threshold)
-    evaluation = Evaluation(objects=list(objects), strategies={name: StrategyResults() for name in names}, keypoints=diagnostics)
+    evaluations = [
+        Evaluation(
+            objects=list(objects),
+            strategies={name: StrategyResults() for name in names},
+            keypoints=KeypointDiagnostics(objects, input_size, config.conf_threshold),
+        )
+        for config in configs
+    ]
     for sample in tqdm(samples, desc="evaluate", dynamic_ncols=True):
         small = resize_sample(sample, *input_size)
-        image = image_to_tensor(small.image)[None].to(device)
-        with torch.no_grad():
-            _synchronise(device)
-            tic = time.perf_counter()
-            output = model(image)
-            _synchronise(device)
-            evaluation.network_ms.append(1000.0 * (time.perf_counter() - tic))
-        output = SegPoseOutput(output.seg_logits.cpu(), output.kp_offsets.cpu(), output.conf_logits.cpu())
+        inference = infer(model, image_to_tensor(small.image)[None], device)
         try:
             targets = make_grid_targets(small, objects)
         except ValueError:  # e.g. an annotated instance behind the camera: no keypoint targets
-            diagnostics.skipped += 1
-        else:
-            diagnostics.add(output, [targets])
-        for name in names:
-            tic = time.perf_counter()
-            estimates = estimate_poses(
-                output,
-                keypoints_3d,
-                small.K,
-                input_size,
-                name,
-                obj_ids=obj_ids,
-                single_instance=single_instance,
-                ground_truth=[sample.instances] if name == "oracle" else None,
-                seed=seed,
-                config=config,
-            )[0]
-            scores = evaluation.strategies[name]
-            scores.fusion_seconds += time.perf_counter() - tic
-            scores.results.extend(match_estimates(sample, estimates, objects))
-        evaluation.images += 1
-    if evaluation.images == 0:
+            targets = None
+        scored = score(
+            inference.output,
+            keypoints_3d,
+            small.K,
+            input_size,
+            names,
+            configs=configs,
+            obj_ids=obj_ids,
+            single_instance=single_instance,
+            ground_truth=[sample.instances],
+            seed=seed,
+        )
+        for evaluation, estimates in zip(evaluations, scored):
+            evaluation.add(sample, inference, targets, estimates)
+    if evaluations[0].images == 0:
         raise ValueError("samples: no test image to evaluate")
-    if not evaluation.strategies[names[0]].results:
-        raise ValueError("the test images hold no instance of the network's objects: do the dataset's objects match the checkpoint's?")
-    return evaluation
+    if not evaluations[0].strategies[names[0]].results:
+        raise ValueError(
+            "the test images hold no instance of the network's objects: "
+            "do the dataset's objects match the checkpoint's?"
+        )
+    return evaluations
 
 
 def _rounded_or_blank(value: float | None) -> float | str:
@@ -177,8 +207,9 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
 
     Files: ``table_<strategy>.csv`` / ``.md`` (per-object, as the paper's Tables 1 and 4),
     ``summary.csv`` / ``summary.md`` (one row per strategy: average REP-5px, ADD-0.1d, fusion ms
-    per object, instances, detected instances and the median estimated-over-true depth),
-    ``timings.json`` (network ms per image, fusion ms per object) and
+    per object (the strategy's selection and PnP), instances, detected instances and the median
+    estimated-over-true depth), ``timings.json`` (network ms per image, instance detection ms per
+    image and per object, each strategy's fusion ms per object) and
     ``keypoints.csv`` / ``.md`` (per-object keypoint errors and confidences, see
     :mod:`e2e_segpose.diagnostics`).
     """
@@ -211,6 +242,8 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
         "images": evaluation.images,
         "network_ms_per_image_mean": float(np.mean(evaluation.network_ms)),
         "network_ms_per_image_median": float(np.median(evaluation.network_ms)),
+        "detection_ms_per_image": 1000.0 * evaluation.detection_seconds / evaluation.images,
+        "detection_ms_per_object": round(evaluation.detection_ms_per_object, 2),
         "fusion_ms_per_object": {row["strategy"]: row["fusion ms/object"] for row in rows},
         "images_without_keypoint_targets": evaluation.keypoints.skipped if evaluation.keypoints is not None else 0,
     }

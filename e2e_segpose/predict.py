@@ -13,7 +13,7 @@ import torch
 
 from e2e_segpose.data.resize import resize_intrinsics
 from e2e_segpose.data.tensors import image_to_tensor
-from e2e_segpose.fusion import correspondences, estimate_poses
+from e2e_segpose.estimate import infer, score
 from e2e_segpose.model import SegPoseNet, load_checkpoint
 from e2e_segpose.objects import bbox_corners
 from e2e_segpose.visualize import figure_row
@@ -43,7 +43,11 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None, device: str = "cpu"
+        cls,
+        path: str | Path,
+        K: np.ndarray | None = None,
+        image_size: tuple[int, int] | None = None,
+        device: str = "cpu",
     ) -> "Predictor":
         """Load ``path``; the camera defaults to the training images' (stored in the checkpoint)."""
         network, meta = load_checkpoint(path, map_location=device)
@@ -51,14 +55,23 @@ class Predictor:
         camera = (meta.get("extra") or {}).get("camera")
         if K is None:
             if image_size is not None:
-                raise ValueError("image_size is only used with K; without K the checkpoint's camera and its size are used")
+                raise ValueError(
+                    "image_size is only used with K; without K the checkpoint's camera and its size are used"
+                )
             if camera is None:
                 raise ValueError(f"{path} stores no camera: pass one (--camera fx,fy,cx,cy)")
             K, image_size = np.asarray(camera["K"], dtype=np.float64), (int(camera["width"]), int(camera["height"]))
         if image_size is None:
             raise ValueError("image_size: give the (W, H) the camera K refers to")
         data = recipe["data"]
-        return cls(network.to(device).eval(), list(meta["objects"]), (int(data["input_width"]), int(data["input_height"])), np.asarray(K, dtype=np.float64), tuple(image_size), torch.device(device))
+        return cls(
+            network.to(device).eval(),
+            list(meta["objects"]),
+            (int(data["input_width"]), int(data["input_height"])),
+            np.asarray(K, dtype=np.float64),
+            tuple(image_size),
+            torch.device(device),
+        )
 
     @property
     def keypoints_3d(self) -> np.ndarray:
@@ -75,29 +88,50 @@ class Predictor:
     ) -> list[dict[str, Any]]:
         """Poses in ``image (H, W, 3)`` uint8 RGB, as JSON-ready dicts.
 
-        With ``figure``, also writes the Fig. 3 row PNG there, outlining the optional
+        The network runs once and the fusion once; with ``figure``, the Fig. 3 row PNG written
+        there shows that fusion's instances and selected candidates, and outlines the optional
         ``ground_truth`` ``(obj_id, R, t)`` poses in green beside the estimates in red.
         """
         import cv2
 
         h, w = image.shape[:2]
         if (w, h) != self.image_size:
-            raise ValueError(f"image is {w}x{h}, but the camera is for {self.image_size[0]}x{self.image_size[1]} images")
+            raise ValueError(
+                f"image is {w}x{h}, but the camera is for {self.image_size[0]}x{self.image_size[1]} images"
+            )
         small = cv2.resize(image, self.input_size, interpolation=cv2.INTER_LINEAR)
         K_small = resize_intrinsics(self.K, self.input_size[0] / w, self.input_size[1] / h)
         ids = [int(o["obj_id"]) for o in self.objects]
-        with torch.no_grad():
-            output = self.network(image_to_tensor(small)[None].to(self.device))
-        estimates = estimate_poses(output, self.keypoints_3d, K_small, self.input_size, strategy, obj_ids=ids)[0]
+        output = infer(self.network, image_to_tensor(small)[None], self.device).output
+        [scored] = score(output, self.keypoints_3d, K_small, self.input_size, [strategy], obj_ids=ids)
+        [[estimates]] = scored.poses.values()
         if figure is not None:
-            with torch.no_grad():
-                selections = correspondences(output, self.keypoints_3d, self.input_size, strategy, obj_ids=ids)[0]
-            labels = output.seg_logits[0].argmax(0).cpu().numpy()
+            [[selections]] = scored.selections.values()
+            labels = output.seg_logits[0].argmax(0).numpy()
             outlines = {i: bbox_corners(np.asarray(o["keypoints"])) for i, o in zip(ids, self.objects)}
-            figure_row(small, labels, len(ids) + 1, selections, estimates, outlines, K_small, figure, ground_truth=ground_truth, title=title)
+            figure_row(
+                small,
+                labels,
+                len(ids) + 1,
+                selections,
+                estimates,
+                outlines,
+                K_small,
+                figure,
+                ground_truth=ground_truth,
+                title=title,
+            )
         names = {int(o["obj_id"]): o["name"] for o in self.objects}
         return [
-            {"obj_id": e.obj_id, "name": names[e.obj_id], "R": e.R.tolist(), "t": e.t.tolist(), "score": e.score, "correspondences": e.num_correspondences, "inliers": int(len(e.inliers))}
+            {
+                "obj_id": e.obj_id,
+                "name": names[e.obj_id],
+                "R": e.R.tolist(),
+                "t": e.t.tolist(),
+                "score": e.score,
+                "correspondences": e.num_correspondences,
+                "inliers": int(len(e.inliers)),
+            }
             for e in estimates
         ]
 

@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from e2e_segpose.fusion import Correspondences, PoseEstimate  # noqa: E402
+from e2e_segpose.fusion.types import Correspondences, PoseEstimate  # noqa: E402
 from e2e_segpose.geometry import project_points  # noqa: E402
 
 __all__ = ["BOX_EDGES", "class_colours", "segmentation_overlay", "figure_row"]

@@ -10,6 +10,9 @@ Weights are normalised per instance to mean 1 over its candidates (:func:`normal
 the optimum does not depend on a common scale of the weights, and the normalisation keeps the
 problem's conditioning (and the end-to-end gradients) independent of how confident the network
 is overall, so confidences can neither collapse nor explode through the pose loss.
+
+This module sits above :mod:`e2e_segpose.fusion` (whose instances and RANSAC poses it takes)
+and below the strategy dispatch, :mod:`e2e_segpose.estimate`.
 """
 
 from __future__ import annotations
@@ -20,30 +23,15 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from e2e_segpose.fusion import InstanceCells, PoseEstimate, cell_candidates
+from e2e_segpose.fusion.types import InstanceCells, PoseEstimate
 from e2e_segpose.layers import PnPResult, weighted_pnp
-from e2e_segpose.model.output import SegPoseOutput
 
-__all__ = ["instance_from_cells", "padded_candidates", "normalise_weights", "refine_poses", "refine_estimates"]
-
-
-def instance_from_cells(output: SegPoseOutput, image: int, cells: torch.Tensor, class_index: int, image_size: tuple[float, float]) -> InstanceCells:
-    """The candidates of the given cells of one image (keeps the autograd graph).
-
-    Args:
-        output: network output for a batch.
-        image: batch index.
-        cells: ``(C,)`` int64 flat (row-major) grid indices.
-        class_index: network class of the instance (1-based).
-        image_size: ``(W, H)`` of the image the keypoints are expressed in, pixels.
-    """
-    scale = torch.tensor(image_size, dtype=output.kp_offsets.dtype, device=output.kp_offsets.device)
-    keypoints, confidences, centres = cell_candidates(output, image, cells)
-    probs = output.seg_logits[image].flatten(1)[:, cells].softmax(dim=0)[class_index]
-    return InstanceCells(class_index, output.grid_size, cells, keypoints * scale, confidences, probs, centres * scale)
+__all__ = ["padded_candidates", "normalise_weights", "refine_poses", "refine_estimates"]
 
 
-def padded_candidates(instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def padded_candidates(
+    instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Every cell x keypoint candidate of each instance, zero-padded into one batch.
 
     Args:
@@ -52,21 +40,22 @@ def padded_candidates(instances: Sequence[InstanceCells], keypoints_3d: Sequence
 
     Returns:
         ``x3d (I, M, 3)``, ``x2d (I, M, 2)`` pixels and ``weight (I, M)`` confidences, with
-        ``M = max C_i N``; padding has weight 0 (ignored by the weighted PnP).
+        ``M = max C_i N``, on the instances' device and in their dtype; padding has weight 0
+        (ignored by the weighted PnP).
     """
     if not instances:
         raise ValueError("instances must not be empty")
     like = instances[0].keypoints
     sizes = [inst.num_cells * inst.keypoints.shape[1] for inst in instances]
     M = max(sizes)
-    x3d = like.new_zeros(len(instances), M, 3)
+    x3d = torch.zeros(len(instances), M, 3, dtype=like.dtype)  # on the host, with the object keypoints: one copy
     x2d = like.new_zeros(len(instances), M, 2)
     weight = like.new_zeros(len(instances), M)
     for i, (inst, kp3d, m) in enumerate(zip(instances, keypoints_3d, sizes)):
-        x3d[i, :m] = kp3d.to(like).repeat(inst.num_cells, 1)
+        x3d[i, :m] = kp3d.to("cpu", like.dtype).repeat(inst.num_cells, 1)
         x2d[i, :m] = inst.keypoints.reshape(-1, 2)
         weight[i, :m] = inst.confidences.reshape(-1)
-    return x3d, x2d, weight
+    return x3d.to(like.device), x2d, weight
 
 
 def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
@@ -104,14 +93,14 @@ def refine_poses(
 
 
 def refine_estimates(
-    estimates: Sequence[tuple[PoseEstimate, InstanceCells]], keypoints_3d: np.ndarray, K: np.ndarray
+    estimates: Sequence[tuple[PoseEstimate, InstanceCells]], keypoints_3d: torch.Tensor, K: torch.Tensor
 ) -> list[PoseEstimate]:
-    """The ``wpnp`` stage of :func:`e2e_segpose.fusion.estimate_poses` for one image.
+    """The ``wpnp`` refinement of one image's RANSAC-EPnP estimates (:func:`e2e_segpose.estimate.estimate_poses`).
 
     Args:
         estimates: the RANSAC-EPnP estimates with the instance each came from.
-        keypoints_3d: ``(K, N, 3)`` class keypoints, metres.
-        K: ``(3, 3)`` camera of the image the keypoints are expressed in.
+        keypoints_3d: ``(K, N, 3)`` float64 class keypoints, metres.
+        K: ``(3, 3)`` float64 camera of the image the keypoints are expressed in.
 
     Returns:
         The estimates with refined poses where the weighted PnP converged.
@@ -119,20 +108,21 @@ def refine_estimates(
     if not estimates:
         return []
     instances = [inst for _, inst in estimates]
-    kp3d = [torch.from_numpy(keypoints_3d[inst.class_index - 1]) for inst in instances]
+    kp3d = [keypoints_3d[inst.class_index - 1] for inst in instances]
     R0 = torch.from_numpy(np.stack([e.R for e, _ in estimates]))
     t0 = torch.from_numpy(np.stack([e.t for e, _ in estimates]))
     with torch.no_grad():
-        result = refine_poses(instances, kp3d, R0, t0, torch.from_numpy(np.asarray(K, dtype=np.float64)))
+        result = refine_poses(instances, kp3d, R0, t0, K)
     refined = []
     for i, (estimate, inst) in enumerate(estimates):
         if bool(result.converged[i]):
+            candidates = inst.num_cells * inst.keypoints.shape[1]
             estimate = replace(
                 estimate,
                 R=result.R[i].numpy().copy(),
                 t=result.t[i].numpy().copy(),
-                num_correspondences=inst.num_cells * inst.keypoints.shape[1],
-                inliers=np.arange(inst.num_cells * inst.keypoints.shape[1]),  # all weighted, none rejected
+                num_correspondences=candidates,
+                inliers=np.arange(candidates),  # all weighted, none rejected
             )
         refined.append(estimate)
     return refined

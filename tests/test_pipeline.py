@@ -10,30 +10,33 @@ import numpy as np
 import pytest
 
 from e2e_segpose.cli import main
-from e2e_segpose.data.bop import BopDataset
-from e2e_segpose.evaluate import match_estimates
-from e2e_segpose.fusion import PoseEstimate
 from e2e_segpose.pipeline import match_objects
 
 
 @pytest.fixture(scope="module")
 def trained(tiny_root, tmp_path_factory):
     """A one-epoch tiny checkpoint on the tiny dataset (enough to exercise the pipeline)."""
+    from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.recipe import Recipe
 
-    from conftest import TINY_SIZE
-
+    # the tiny images' own size, unresized (``from conftest import`` would find tests/data/conftest.py)
+    h, w = BopDataset(tiny_root, "train")[0].image.shape[:2]
+    size = {"image_width": w, "image_height": h, "input_width": w, "input_height": h}
     out = tmp_path_factory.mktemp("run")
-    recipe = Recipe.from_dict({"model": {"backbone": "tiny"}, "data": TINY_SIZE, "optim": {"epochs": 1, "batch_size": 2}, "name": "tiny"})
+    recipe = Recipe.from_dict(
+        {"model": {"backbone": "tiny"}, "data": size, "optim": {"epochs": 1, "batch_size": 2}, "name": "tiny"}
+    )
     train_baseline(recipe, tiny_root, out)
     return out / "checkpoint.pt"
 
 
 def test_eval_writes_tables_for_every_strategy(trained, tiny_root, tmp_path, capsys):
     out = tmp_path / "eval"
-    assert main(["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(out), "--strategies", "NF,B-10,wpnp,oracle"]) == 0
-    for name in ("summary.csv", "summary.md", "timings.json", "table_NF.csv", "table_B10.md", "table_wpnp.csv", "table_oracle.md", "keypoints.md"):
+    args = ["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(out)]
+    assert main(args + ["--strategies", "NF,B-10,wpnp,oracle"]) == 0
+    tables = ("table_NF.csv", "table_B10.md", "table_wpnp.csv", "table_oracle.md", "keypoints.md")
+    for name in ("summary.csv", "summary.md", "timings.json", *tables):
         assert (out / name).is_file(), name
     with (out / "keypoints.csv").open() as f:
         keypoints = {row["object"]: row for row in csv.DictReader(f)}
@@ -41,8 +44,11 @@ def test_eval_writes_tables_for_every_strategy(trained, tiny_root, tmp_path, cap
     assert cells > 0 and int(keypoints["average"]["cells"]) == cells
     timings = json.loads((out / "timings.json").read_text())
     assert timings["images"] == 4 and timings["network_ms_per_image_mean"] > 0
+    assert timings["detection_ms_per_image"] > 0  # timed apart from each strategy's fusion
+    assert set(timings["fusion_ms_per_object"]) == {"NF", "B-10", "wpnp", "oracle"}
     summary = (out / "summary.csv").read_text().splitlines()
-    assert summary[0] == "strategy,REP-5px,ADD-0.1d,fusion ms/object,instances,detected,depth est/gt" and len(summary) == 5
+    assert summary[0] == "strategy,REP-5px,ADD-0.1d,fusion ms/object,instances,detected,depth est/gt"
+    assert len(summary) == 5
     assert "| B-10 |" in capsys.readouterr().out
 
 
@@ -66,9 +72,11 @@ def test_bad_input_is_a_clear_error(trained, tiny_root, tmp_path, capsys):
     Image.fromarray(np.zeros((50, 70, 3), np.uint8)).save(wrong)
     assert main(["predict", str(trained), str(wrong), "--out", str(tmp_path / "p")]) == 2
     assert "70x50" in capsys.readouterr().err
-    assert main(["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(tmp_path / "e"), "--strategies", "B-ten"]) == 2
+    args = ["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(tmp_path / "e")]
+    assert main(args + ["--strategies", "B-ten"]) == 2
     assert "B-ten" in capsys.readouterr().err
-    assert main(["eval", str(tmp_path / "nope.pt"), "--data", str(tiny_root), "--split", "train", "--out", str(tmp_path / "e")]) == 2
+    args[1] = str(tmp_path / "nope.pt")
+    assert main(args) == 2
     assert "nope.pt" in capsys.readouterr().err
 
 
@@ -83,24 +91,6 @@ def test_a_dataset_of_other_objects_is_refused(trained, tiny_root, tmp_path, cap
     assert main(["eval", str(trained), "--data", str(other), "--split", "train", "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "checkpoint's object" in err and "1 (can)" in err
-
-
-def test_estimates_are_matched_to_the_right_instances(tiny_root):
-    dataset = BopDataset(tiny_root, "train")
-    sample, objects = dataset[0], dataset.objects
-    # perfect estimates listed in reverse order, plus one spurious estimate of an absent object
-    present = {inst.obj_id for inst in sample.instances}
-    absent = next(o.obj_id for o in objects if o.obj_id not in present)
-    estimates = [PoseEstimate(i.obj_id, i.R.copy(), i.t.copy(), 1.0, 1, 8, np.arange(8)) for i in reversed(sample.instances)]
-    # a worse second estimate of the first instance's object, listed first: the better one must win
-    first = sample.instances[0]
-    estimates.insert(0, PoseEstimate(first.obj_id, first.R.copy(), first.t + 0.05, 1.0, 1, 8, np.arange(8)))
-    estimates.append(PoseEstimate(absent, np.eye(3), np.array([0, 0, 1.0]), 1.0, 1, 8, np.arange(8)))
-    results = match_estimates(sample, estimates, objects)
-    assert [r.obj_id for r in results] == [i.obj_id for i in sample.instances]
-    assert all(r.add_m == pytest.approx(0, abs=1e-12) and r.rep_px == pytest.approx(0, abs=1e-9) for r in results)
-    missed = match_estimates(sample, estimates[1:2], objects)
-    assert sum(r.detected for r in missed) == 1 and len(missed) == len(sample.instances)
 
 
 def test_match_objects_orders_by_checkpoint_and_overrides_symmetry(objects):
@@ -120,12 +110,14 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
         "[e2e]\nmin_cells = 2\nloss_cap = 1e-9\n"  # every used instance capped: pose_capped == pose_used
     )
     results = tmp_path / "results.md"
-    args = ["compare", "--baseline", str(trained), "--recipe", str(recipe), "--data", str(tiny_root), "--split", "train"]
+    args = ["compare", "--baseline", str(trained), "--recipe", str(recipe), "--data", str(tiny_root)]
+    args += ["--split", "train"]
     assert main(args + ["--out", str(tmp_path / "cmp"), "--results", str(results), "--conf-threshold", "0"]) == 0
     text = results.read_text()
     for label in ("| baseline | B-10 |", "| baseline | wpnp |", "| fine-tuned | B-10 |", "| fine-tuned | wpnp |"):
         assert label in text, label
-    assert "| model | seg acc | kp err px |" in text and (tmp_path / "cmp" / "eval_fine-tuned" / "keypoints.md").is_file()
+    assert "| model | seg acc | kp err px |" in text
+    assert (tmp_path / "cmp" / "eval_fine-tuned" / "keypoints.md").is_file()
     with (tmp_path / "cmp" / "finetune" / "history.csv").open() as f:
         (log,) = list(csv.DictReader(f))
     assert float(log["pose_capped"]) == float(log["pose_used"]) > 0

@@ -5,20 +5,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from e2e_segpose.fusion import Strategy, detect_instances, estimate_poses, parse_strategy
+from e2e_segpose.estimate import estimate_poses
+from e2e_segpose.fusion.instances import detect_instances, instance_from_cells
 from e2e_segpose.geometry import project_points
-from e2e_segpose.wpnp import instance_from_cells, normalise_weights, padded_candidates
-from test_fusion import BOX, CAMERA, IMAGE_SIZE, one_object_scene
-
-
-def test_wpnp_names():
-    assert parse_strategy("wpnp") == Strategy("wpnp", 10)
-    assert parse_strategy("WPnP-5") == Strategy("wpnp", 5)
-    assert str(parse_strategy("wpnp")) == "wpnp" and str(parse_strategy("wpnp-3")) == "wpnp-3"
+from e2e_segpose.wpnp import normalise_weights, padded_candidates, refine_estimates
+from synthetic_outputs import BOX, CAMERA, IMAGE_SIZE, one_object_scene, with_gradients
 
 
 def _reprojection_error(R, t, R_gt, t_gt) -> float:
-    return float(np.linalg.norm(project_points(BOX, CAMERA, R, t) - project_points(BOX, CAMERA, R_gt, t_gt), axis=1).mean())
+    errors = project_points(BOX, CAMERA, R, t) - project_points(BOX, CAMERA, R_gt, t_gt)
+    return float(np.linalg.norm(errors, axis=1).mean())
 
 
 def test_wpnp_recovers_the_pose_and_uses_every_candidate():
@@ -37,7 +33,10 @@ def test_wpnp_averages_noise_better_than_b10():
         scene, R, t, kp, rows, cols = one_object_scene(np.random.default_rng(seed))
         scene.paint(1, kp, rows, cols, noise_px=4.0)
         output = scene.output()
-        err = {s: _reprojection_error(*(lambda e: (e.R, e.t))(estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, s)[0][0]), R, t) for s in ("B-10", "wpnp")}
+        err = {}
+        for strategy in ("B-10", "wpnp"):
+            [[estimate]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, strategy)
+            err[strategy] = _reprojection_error(estimate.R, estimate.t, R, t)
         wins += err["wpnp"] < err["B-10"]
         errors.append(err)
     assert wins >= 5, errors
@@ -53,29 +52,32 @@ def test_low_confidence_outliers_barely_move_the_weighted_pose():
     assert _reprojection_error(estimate.R, estimate.t, R, t) < 0.5
 
 
-def test_instance_from_cells_matches_detection_and_keeps_gradients():
-    scene, *_ = one_object_scene(np.random.default_rng(2))
-    output = scene.output()
-    output.kp_offsets.requires_grad_(True)
-    output.conf_logits.requires_grad_(True)
-    [[detected]] = detect_instances(output, IMAGE_SIZE)
-    rebuilt = instance_from_cells(output, 0, detected.cells, detected.class_index, IMAGE_SIZE)
-    torch.testing.assert_close(rebuilt.keypoints, detected.keypoints)
-    torch.testing.assert_close(rebuilt.confidences, detected.confidences)
-    torch.testing.assert_close(rebuilt.cell_centres, detected.cell_centres)
-    x3d, x2d, w = padded_candidates([rebuilt, rebuilt], [torch.from_numpy(BOX)] * 2)
-    (x2d.sum() + w.sum()).backward()
-    assert output.kp_offsets.grad.abs().sum() > 0 and output.conf_logits.grad.abs().sum() > 0
+def test_refinement_keeps_the_start_where_the_weighted_pnp_does_not_converge():
+    scene, R, t, *_ = one_object_scene(np.random.default_rng(5))
+    [[instance]] = detect_instances(scene.output(), IMAGE_SIZE)
+    [[start]] = estimate_poses(scene.output(), BOX[None], CAMERA, IMAGE_SIZE, "B-10")
+    kp3d, K = torch.from_numpy(BOX[None]), torch.from_numpy(CAMERA)
+    [refined] = refine_estimates([(start, instance)], kp3d, K)
+    candidates = instance.num_cells * len(BOX)  # all weighted, none rejected
+    assert refined.num_correspondences == candidates and refined.inliers.tolist() == list(range(candidates))
+    assert _reprojection_error(refined.R, refined.t, R, t) < 0.2
+    zero = instance_from_cells(scene.output(), 0, instance.cells, 1, IMAGE_SIZE)
+    zero = type(zero)(**{**zero.__dict__, "confidences": torch.zeros_like(zero.confidences)})  # no usable point
+    [kept] = refine_estimates([(start, zero)], kp3d, K)
+    assert kept is start
+    assert refine_estimates([], kp3d, K) == []
 
 
-def test_padding_and_weight_normalisation():
-    scene, *_ = one_object_scene(np.random.default_rng(4))
-    [[inst]] = detect_instances(scene.output(), IMAGE_SIZE)
-    small = instance_from_cells(scene.output(), 0, inst.cells[:3], 1, IMAGE_SIZE)
+def test_padding_and_weight_normalisation_keep_gradients():
+    output = with_gradients(one_object_scene(np.random.default_rng(4))[0].output())
+    [[inst]] = detect_instances(output, IMAGE_SIZE)
+    small = instance_from_cells(output, 0, inst.cells[:3], 1, IMAGE_SIZE)
     x3d, x2d, w = padded_candidates([inst, small], [torch.from_numpy(BOX)] * 2)
     n = len(BOX)
-    assert x2d.shape == (2, inst.num_cells * n, 2)
+    assert x2d.shape == (2, inst.num_cells * n, 2) and x3d.dtype == x2d.dtype == torch.float32
     assert (w[1, 3 * n :] == 0).all() and (w[1, : 3 * n] > 0).all()
     torch.testing.assert_close(x3d[1, n : 2 * n], torch.from_numpy(BOX).float())
+    (x2d.sum() + w.sum()).backward()
+    assert output.kp_offsets.grad.abs().sum() > 0 and output.conf_logits.grad.abs().sum() > 0
     wn = normalise_weights(torch.tensor([[2.0, 4.0, 0.0], [1.0, 1.0, 1.0]]))
     torch.testing.assert_close(wn, torch.tensor([[2 / 3, 4 / 3, 0.0], [1.0, 1.0, 1.0]]))

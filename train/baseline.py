@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from e2e_segpose.data.bop import BopDataset
+from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_weights
 from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet, load_checkpoint

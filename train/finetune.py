@@ -27,8 +27,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from e2e_segpose.data.bop import BopDataset
-from e2e_segpose.fusion import FusionConfig, ransac_epnp, select_correspondences
+from e2e_segpose.data.bop_dataset import BopDataset
+from e2e_segpose.fusion.instances import detach_to_cpu, group_cells, instance_from_cells
+from e2e_segpose.fusion.ransac import ransac_epnp
+from e2e_segpose.fusion.selection import select_correspondences
+from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.objects import ObjectModel
@@ -37,7 +40,7 @@ from e2e_segpose.train.baseline import epoch_loader, first_camera, paper_loss, t
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
 from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import Recipe, load_recipe
-from e2e_segpose.wpnp import instance_from_cells, refine_poses
+from e2e_segpose.wpnp import refine_poses
 
 __all__ = ["E2EConfig", "PoseTerm", "load_e2e_recipe", "finetune"]
 
@@ -83,7 +86,9 @@ def load_e2e_recipe(name_or_path: str | Path) -> tuple[Recipe, E2EConfig]:
         raise ValueError(f"recipe {recipe.name!r}: unknown key(s) {sorted(bad)} in [e2e]; allowed {sorted(allowed)}")
     config = E2EConfig(**table)
     if config.pose_loss not in ("add", "reprojection"):
-        raise ValueError(f"recipe {recipe.name!r}: [e2e] pose_loss must be 'add' or 'reprojection', got {config.pose_loss!r}")
+        raise ValueError(
+            f"recipe {recipe.name!r}: [e2e] pose_loss must be 'add' or 'reprojection', got {config.pose_loss!r}"
+        )
     return recipe, config
 
 
@@ -102,53 +107,67 @@ class PoseTerm:
         self.keypoints = [torch.from_numpy(o.keypoints) for o in objects]
         rng = np.random.default_rng(0)
         count = min(config.num_points, *(len(o.points) for o in objects))
-        self.points = torch.from_numpy(np.stack([o.points[rng.choice(len(o.points), size=count, replace=False)] for o in objects]))
+        chosen = [o.points[rng.choice(len(o.points), size=count, replace=False)] for o in objects]
+        self.points = torch.from_numpy(np.stack(chosen))
         self.diameter = torch.tensor([o.diameter for o in objects], dtype=torch.float64)
         self.symmetric = torch.tensor([o.symmetric for o in objects])
 
     def __call__(self, output: SegPoseOutput, batch: TrainingBatch) -> dict[str, torch.Tensor]:
         """``{"loss_pose": L_pose, "pose_used": instances used, "pose_seen": instances seen,
-        "pose_capped": used instances at the loss cap}`` (a capped instance gives no gradient)."""
-        instances, starts, cameras, truths = [], [], [], []
-        seen = 0
+        "pose_capped": used instances at the loss cap}`` (a capped instance gives no gradient).
+
+        The device is waited for a fixed number of times per batch, not per instance: the
+        instances' cells come from one ``nonzero`` over the batch's instance maps, and the
+        RANSAC-EPnP starts from one copy of all the instances' candidates to the host.
+        """
         fusion = FusionConfig(conf_threshold=self.config.init_conf_threshold)
-        for b, j in (batch.inst_class > 0).nonzero().tolist():
-            k = int(batch.inst_class[b, j])
-            cells = (batch.instance[b].flatten() == j).nonzero().flatten()
-            seen += 1
-            if cells.numel() < self.config.min_cells:
-                continue
-            inst = instance_from_cells(output, b, cells, k, self.input_size)
-            corr = select_correspondences(inst, self.keypoints[k - 1], self.config.init_strategy, config=fusion)
-            start = ransac_epnp(corr, batch.K[b].cpu().numpy(), config=fusion)
-            if start is None:
-                continue
-            instances.append(inst)
-            starts.append(start)
-            cameras.append(batch.K[b])
-            truths.append((b, j, k))
+        classes = batch.inst_class.cpu()  # (B, I)
+        seen = int((classes > 0).sum())
+        labels = batch.instance.flatten(1)  # (B, S_h * S_w) instance index per cell, -1 background
+        image, cell = (labels >= 0).nonzero(as_tuple=True)  # row-major: instances' cells in increasing order
+        candidates = []  # (instance on the output's device, (b, j, k))
+        for b, j, group in group_cells(image, labels[image, cell], classes.shape[1]):
+            k = int(classes[b, j])
+            if k > 0 and group.numel() >= self.config.min_cells:
+                candidates.append((instance_from_cells(output, b, cell[group], k, self.input_size), (b, j, k)))
+        cameras = batch.K.cpu()
+        instances, starts, truths = [], [], []
+        for (inst, (b, j, k)), host in zip(candidates, detach_to_cpu([inst for inst, _ in candidates])):
+            corr = select_correspondences(host, self.keypoints[k - 1], self.config.init_strategy, config=fusion)
+            start = ransac_epnp(corr, cameras[b], config=fusion)
+            if start is not None:
+                instances.append(inst)
+                starts.append(start)
+                truths.append((b, j, k))
         zero = output.kp_offsets.sum() * 0.0
         if not instances:
-            return {"loss_pose": zero, "pose_used": torch.tensor(0.0), "pose_seen": torch.tensor(float(seen)), "pose_capped": torch.tensor(0.0)}
+            return {
+                "loss_pose": zero,
+                "pose_used": torch.tensor(0.0),
+                "pose_seen": torch.tensor(float(seen)),
+                "pose_capped": torch.tensor(0.0),
+            }
         device = output.kp_offsets.device
+        b_idx = torch.tensor([b for b, _, _ in truths], device=device)
+        j_idx = torch.tensor([j for _, j, _ in truths], device=device)
+        K = batch.K[b_idx]
         result = refine_poses(
             instances,
             [self.keypoints[k - 1] for _, _, k in truths],
             torch.from_numpy(np.stack([s.R for s in starts])),
             torch.from_numpy(np.stack([s.t for s in starts])),
-            torch.stack(cameras),
+            K,
             max_iters=self.config.max_iters,
         )
-        b_idx = torch.tensor([b for b, _, _ in truths], device=device)
-        j_idx = torch.tensor([j for _, j, _ in truths], device=device)
         classes = torch.tensor([k - 1 for _, _, k in truths])
         truth = (batch.inst_R[b_idx, j_idx].to(result.R), batch.inst_t[b_idx, j_idx].to(result.R))
         points, symmetric = self.points[classes].to(result.R), self.symmetric[classes].to(device)
+        cap = self.config.loss_cap
         if self.config.pose_loss == "reprojection":
-            K = torch.stack(cameras).to(result.R)
-            losses = reprojection_pose_loss(result.R, result.t, *truth, points, K, symmetric, cap=self.config.loss_cap)
+            losses = reprojection_pose_loss(result.R, result.t, *truth, points, K.to(result.R), symmetric, cap=cap)
         else:
-            losses = pose_loss(result.R, result.t, *truth, points, self.diameter[classes].to(result.R), symmetric, cap=self.config.loss_cap)
+            diameter = self.diameter[classes].to(result.R)
+            losses = pose_loss(result.R, result.t, *truth, points, diameter, symmetric, cap=cap)
         used = result.converged
         mean = torch.where(used, losses, 0.0).sum() / used.sum().clamp_min(1)
         capped = (used & (losses.detach() >= self.config.loss_cap)).sum().float()
@@ -197,7 +216,12 @@ def finetune(
         output = model(batch.images)
         terms = criterion(output, batch.cls, batch.kp2d)
         pose = pose_term(output, batch)
-        total = config.seg_weight * terms.seg + recipe.loss.beta * terms.pos + recipe.loss.gamma * terms.conf + config.pose_weight * pose["loss_pose"]
+        total = (
+            config.seg_weight * terms.seg
+            + recipe.loss.beta * terms.pos
+            + recipe.loss.gamma * terms.conf
+            + config.pose_weight * pose["loss_pose"]
+        )
         return {"loss": total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf, **pose}
 
     extra = {"class_weights": list(class_weights), "camera": first_camera(samples), "base_checkpoint": str(checkpoint)}

@@ -16,7 +16,9 @@ import sys
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("compare", help="baseline vs fine-tuned x B-10 vs wpnp table (docs/results.md)")
-    parser.add_argument("--baseline", default="demo_out/train/checkpoint.pt", help="baseline checkpoint (default: the demo's)")
+    parser.add_argument(
+        "--baseline", default="demo_out/train/checkpoint.pt", help="baseline checkpoint (default: the demo's)"
+    )
     parser.add_argument("--recipe", default="e2e_demo", help="fine-tuning recipe (default e2e_demo)")
     parser.add_argument("--data", default="demo_out/data", help="BOP dataset root (default: the demo's)")
     parser.add_argument("--train-split", default=None, help="split to fine-tune on (default: the recipe's)")
@@ -24,7 +26,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="demo_out/compare", help="folder for the fine-tuned run and the tables")
     parser.add_argument("--results", default="docs/results.md", help="Markdown file for the table")
     parser.add_argument("--strategies", default="B-10,wpnp", help="fusion strategies (default B-10,wpnp)")
-    parser.add_argument("--conf-threshold", type=float, default=0.5, help="keypoint-confidence threshold of the fusion (authors: 0.5)")
+    parser.add_argument(
+        "--conf-threshold", type=float, default=0.5, help="keypoint-confidence threshold of the fusion (authors: 0.5)"
+    )
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     parser.set_defaults(func=run)
 
@@ -33,10 +37,10 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.checks import SizeCheckedSamples
     from e2e_segpose.evaluate import evaluate, write_report
-    from e2e_segpose.fusion import FusionConfig
+    from e2e_segpose.fusion.types import FusionConfig
     from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
     from e2e_segpose.train.loop import CHECKPOINT_NAME
@@ -47,9 +51,13 @@ def run(args: argparse.Namespace) -> int:
     if args.train_split is not None:
         recipe = replace(recipe, data=replace(recipe.data, split=args.train_split))
     if not Path(args.baseline).is_file():
-        raise FileNotFoundError(f"baseline checkpoint not found: {args.baseline} (run `make demo` first, or pass --baseline)")
+        raise FileNotFoundError(
+            f"baseline checkpoint not found: {args.baseline} (run `make demo` first, or pass --baseline)"
+        )
     finetuned = out / "finetune" / CHECKPOINT_NAME
-    history = finetune(args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device)
+    history = finetune(
+        args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device
+    )
 
     device = select_device(args.device)
     dataset = BopDataset(args.data, args.split)
@@ -57,27 +65,35 @@ def run(args: argparse.Namespace) -> int:
     rows, keypoints = [], []
     for label, checkpoint in (("baseline", Path(args.baseline)), ("fine-tuned", finetuned)):
         trained = load_trained(checkpoint, dataset.objects, device=str(device))
-        evaluation = evaluate(
+        [evaluation] = evaluate(
             trained.network,
             SizeCheckedSamples(dataset, trained.image_size),
             trained.objects,
             input_size=trained.input_size,
             strategies=strategies,
             device=device,
-            config=FusionConfig(conf_threshold=args.conf_threshold),
+            configs=[FusionConfig(conf_threshold=args.conf_threshold)],
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]
         if summary["keypoints"]:
             keypoints.append(dict(model=label, **summary["keypoints"][-1]))
-    command = "segpose compare " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["compare"] else "segpose compare"
+    command = "segpose compare"
+    if sys.argv[1:2] == ["compare"]:
+        command += " " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     write_results(Path(args.results), rows, keypoints, history, command, recipe_path(args.recipe), args)
     print(Path(args.results).read_text())
     return 0
 
 
 def write_results(
-    path, rows: list[dict], keypoints: list[dict], history: list[dict], command: str, recipe_file, args: argparse.Namespace
+    path,
+    rows: list[dict],
+    keypoints: list[dict],
+    history: list[dict],
+    command: str,
+    recipe_file,
+    args: argparse.Namespace,
 ) -> None:
     """Write the comparison table, what explains it and the command and recipe to ``path`` (Markdown).
 
@@ -91,28 +107,34 @@ def write_results(
     kp_columns = [c for c in (keypoints[0] if keypoints else {}) if c not in ("object", "cells")]
     kp_table = "(no foreground cell in the test images)\n"
     if keypoints:
-        kp_table = markdown_table(kp_columns, [[table_number(row.get(c, "")) for c in kp_columns] for row in keypoints])
+        kp_rows = [[table_number(row.get(c, "")) for c in kp_columns] for row in keypoints]
+        kp_table = markdown_table(kp_columns, kp_rows)
     logged = {key for row in history for key in row}
-    log_columns = [c for c in ("epoch", "loss_pose", "pose_seen", "pose_used", "pose_capped", "loss_pos", "loss_conf") if c in logged]
+    log_keys = ("epoch", "loss_pose", "pose_seen", "pose_used", "pose_capped", "loss_pos", "loss_conf")
+    log_columns = [c for c in log_keys if c in logged]
     log_table = markdown_table(log_columns, [[table_number(row.get(c, "")) for c in log_columns] for row in history])
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         "# Baseline vs end-to-end fine-tuning\n\n"
         f"Held-out split `{args.split}` of `{args.data}`; baseline checkpoint `{args.baseline}`, fine-tuned "
         f"with `{recipe_file.name}` into `{args.out}/finetune`. REP-5px and ADD-0.1d in % (ADD-S for symmetric "
-        "objects), averaged over objects; fusion ms per ground-truth object on this machine's CPU; detected: "
-        "instances that got a pose; depth est/gt: median estimated over true distance of the detected instances; "
-        f"keypoint-confidence threshold {args.conf_threshold} (the authors': 0.5).\n\n"
+        "objects), averaged over objects; fusion ms per ground-truth object on this machine's CPU (the "
+        "strategy's selection and PnP; the instance detection the strategies share is in "
+        "`OUT/eval_*/timings.json`); detected: instances that got a pose; depth est/gt: median estimated over "
+        f"true distance of the detected instances; keypoint-confidence threshold {args.conf_threshold} (the "
+        "authors': 0.5).\n\n"
         + table
-        + "\nKeypoints of the held-out foreground cells, averaged over objects (`OUT/eval_*/keypoints.md` has them per "
-        "object): segmentation accuracy, error of the predicted 2D keypoints in input pixels (mean, median), the "
-        "same error for keypoints left at their cell centres, the fractions within 5 and 10 px, the mean confidence "
-        "and the fraction above the fusion's threshold.\n\n"
+        + "\nKeypoints of the held-out foreground cells, averaged over objects (`OUT/eval_*/keypoints.md` has "
+        "them per object): segmentation accuracy, error of the predicted 2D keypoints in input pixels (mean, "
+        "median), the same error for keypoints left at their cell centres, the fractions within 5 and 10 px, the "
+        "mean confidence and the fraction above the fusion's threshold.\n\n"
         + kp_table
-        + "\nFine-tuning log (`OUT/finetune/history.csv`), per-batch means: pose loss, ground-truth instances seen, "
-        "used (a RANSAC start and a converged weighted PnP) and capped (pose loss at `loss_cap`, hence no gradient).\n\n"
+        + "\nFine-tuning log (`OUT/finetune/history.csv`), per-batch means: pose loss, ground-truth instances "
+        "seen, used (a RANSAC start and a converged weighted PnP) and capped (pose loss at `loss_cap`, hence no "
+        "gradient).\n\n"
         + log_table
-        + f"\nProduced by:\n\n```bash\n{command}\n```\n\nwith the recipe `{recipe_file.name}`:\n\n```toml\n{recipe_file.read_text().strip()}\n```\n"
+        + f"\nProduced by:\n\n```bash\n{command}\n```\n\nwith the recipe `{recipe_file.name}`:\n\n"
+        + f"```toml\n{recipe_file.read_text().strip()}\n```\n"
     )
 
 

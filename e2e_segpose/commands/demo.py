@@ -35,7 +35,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--relaxed-conf",
         type=float,
         default=0.0,
-        help="also evaluate with this keypoint-confidence threshold instead of the authors' 0.5 (default 0; report/relaxed)",
+        help=(
+            "also evaluate with this keypoint-confidence threshold instead of the authors' 0.5 "
+            "(default 0; report/relaxed)"
+        ),
     )
     parser.add_argument(
         "--pretrained",
@@ -51,10 +54,10 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from e2e_segpose.commands._shared import with_epochs
-    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.synth import generate_split
     from e2e_segpose.evaluate import evaluate, write_report
-    from e2e_segpose.fusion import FusionConfig
+    from e2e_segpose.fusion.types import FusionConfig
     from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.predict import Predictor
     from e2e_segpose.train.baseline import train_baseline
@@ -84,11 +87,17 @@ def run(args: argparse.Namespace) -> int:
     test = BopDataset(data, "test")
     trained = load_trained(checkpoint, test.objects, device=str(device))
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
-    evaluation = evaluate(trained.network, test, trained.objects, input_size=trained.input_size, strategies=strategies, device=device)
-    summary = write_report(evaluation, report)
-    relaxed = FusionConfig(conf_threshold=args.relaxed_conf)
-    evaluation = evaluate(trained.network, test, trained.objects, input_size=trained.input_size, strategies=strategies, device=device, config=relaxed)
-    write_report(evaluation, report / "relaxed")
+    authors, relaxed = evaluate(  # one network pass, scored with both keypoint-confidence thresholds
+        trained.network,
+        test,
+        trained.objects,
+        input_size=trained.input_size,
+        strategies=strategies,
+        device=device,
+        configs=[FusionConfig(), FusionConfig(conf_threshold=args.relaxed_conf)],
+    )
+    summary = write_report(authors, report)
+    write_report(relaxed, report / "relaxed")
     for name in ("loss.png", "history.csv"):
         shutil.copyfile(out / "train" / name, report / name)
     figures = report / "figures"
@@ -97,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     for i in range(min(args.figures, len(test))):
         sample = test[i]
         truth = [(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
-        predictor.predict(sample.image, "B-10", figure=figures / f"test_{i:04d}_B10.png", title=f"test image {i} (B-10)", ground_truth=truth)
+        figure = figures / f"test_{i:04d}_B10.png"
+        predictor.predict(sample.image, "B-10", figure=figure, title=f"test image {i} (B-10)", ground_truth=truth)
     write_readme(report, summary, recipe.name, args)
     print("authors' thresholds:\n" + (report / "summary.md").read_text())
     print(f"keypoint-confidence threshold {args.relaxed_conf}:\n" + (report / "relaxed" / "summary.md").read_text())
@@ -110,16 +120,19 @@ def write_readme(report, summary: dict, recipe_name: str, args: argparse.Namespa
     timings = summary["timings"]
     text = (
         "# e2e-segpose demo report\n\n"
-        f"Tiny SegPoseNet trained with the `{recipe_name}` recipe on {args.n_train} synthetic images of the six "
-        f"embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and ADD-0.1d in % "
-        "(ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
+        f"Tiny SegPoseNet trained with the `{recipe_name}` recipe on {args.n_train} synthetic images of the "
+        f"six embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and "
+        "ADD-0.1d in % (ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
         + "With the authors' fusion thresholds (class probability 0.3, keypoint confidence 0.5):\n\n"
         + (report / "summary.md").read_text()
-        + f"\nWith the keypoint-confidence threshold lowered to {args.relaxed_conf} (`relaxed/`). A CPU-trained network's "
-        "confidences, trained toward exp(-tau * error), pass 0.5 only where its keypoints are within about 10 px of the "
-        "truth, so at the authors' threshold B-n and HC pose few instances (`keypoints.md`: errors and confidences).\n\n"
+        + f"\nWith the keypoint-confidence threshold lowered to {args.relaxed_conf} (`relaxed/`), scored on the "
+        "same network outputs. A CPU-trained network's confidences, trained toward exp(-tau * error), pass 0.5 "
+        "only where its keypoints are within about 10 px of the truth, so at the authors' threshold B-n and HC "
+        "pose few instances (`keypoints.md`: errors and confidences).\n\n"
         + (report / "relaxed" / "summary.md").read_text()
-        + f"\nNetwork: {timings['network_ms_per_image_mean']:.1f} ms per image (mean, this machine).\n\n"
+        + f"\nNetwork: {timings['network_ms_per_image_mean']:.1f} ms per image (mean, this machine); instance "
+        f"detection, shared by the strategies: {timings['detection_ms_per_object']} ms per object (the fusion "
+        "ms/object above are each strategy's selection and PnP).\n\n"
         "Files: `summary.csv|md` (one row per strategy), `table_<strategy>.csv|md` (per object, as the paper's "
         "Tables 1 and 4), `keypoints.csv|md` (per object: keypoint errors against the cell-centre level, "
         "confidences), `timings.json`, `loss.png` and `history.csv` (training), `figures/` (the paper's Fig. 3 "

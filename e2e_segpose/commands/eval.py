@@ -11,29 +11,33 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--data", required=True, help="BOP dataset root")
     parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
     parser.add_argument("--out", required=True, help="folder for the tables and timings")
-    parser.add_argument("--strategies", default="NF,HC,B-10,oracle", help="comma-separated (default: NF,HC,B-10,oracle)")
+    parser.add_argument(
+        "--strategies", default="NF,HC,B-10,oracle", help="comma-separated (default: NF,HC,B-10,oracle)"
+    )
     parser.add_argument("--single-instance", action="store_true", help="one instance per class (the authors' fusion)")
     parser.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
-    parser.add_argument("--conf-threshold", type=float, default=0.5, help="keypoint-confidence threshold of the fusion (authors: 0.5)")
+    parser.add_argument(
+        "--conf-threshold", type=float, default=0.5, help="keypoint-confidence threshold of the fusion (authors: 0.5)"
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.checks import SizeCheckedSamples
     from e2e_segpose.evaluate import evaluate, write_report
-    from e2e_segpose.fusion import FusionConfig
+    from e2e_segpose.fusion.types import FusionConfig
     from e2e_segpose.pipeline import load_trained, select_device
 
     device = select_device(args.device)
     dataset = BopDataset(args.data, args.split)
     trained = load_trained(args.checkpoint, dataset.objects, device=str(device))
     samples = SizeCheckedSamples(dataset, trained.image_size, args.max_images)
-    evaluation = evaluate(
+    [evaluation] = evaluate(
         trained.network,
         samples,
         trained.objects,
@@ -42,10 +46,14 @@ def run(args: argparse.Namespace) -> int:
         device=device,
         seed=args.seed,
         single_instance=args.single_instance,
-        config=FusionConfig(conf_threshold=args.conf_threshold),
+        configs=[FusionConfig(conf_threshold=args.conf_threshold)],
     )
     summary = write_report(evaluation, args.out)
     print((Path(args.out) / "summary.md").read_text())
-    print(f"network {summary['timings']['network_ms_per_image_mean']:.1f} ms/image; tables in {args.out}")
+    timings = summary["timings"]
+    print(
+        f"network {timings['network_ms_per_image_mean']:.1f} ms/image, instance detection "
+        f"{timings['detection_ms_per_object']} ms/object; tables in {args.out}"
+    )
     return 0
 

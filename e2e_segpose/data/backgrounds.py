@@ -21,7 +21,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from e2e_segpose.data.bop import IMAGE_EXTENSIONS, read_image
+from e2e_segpose.data.image_io import IMAGE_EXTENSIONS, read_image
 
 __all__ = ["BackgroundSource", "ProceduralBackgrounds", "ImageBackgrounds", "background_source"]
 

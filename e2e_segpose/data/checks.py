@@ -1,12 +1,55 @@
-"""Checks that images match the size a recipe (and its camera) expects."""
+"""Checks of the data layer's inputs: camera matrices, poses, samples and image sizes.
+
+Each raises ``ValueError`` naming the argument or field it rejects.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from e2e_segpose.data.sample import Sample
 
-__all__ = ["check_image_size", "SizeCheckedSamples"]
+__all__ = ["check_intrinsics", "check_pose", "check_sample", "check_image_size", "SizeCheckedSamples"]
+
+
+def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
+    """Return ``K`` as a float64 ``(3, 3)`` camera matrix, or raise ValueError naming ``name``."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise ValueError(f"{name} must be a finite (3, 3) camera matrix, got shape {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+        raise ValueError(f"{name} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+    return K
+
+
+def check_pose(R: np.ndarray, t: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``R (3, 3)`` and ``t (3,)`` as float64, or raise ValueError naming ``name``."""
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
+        raise ValueError(f"{name}: R must be finite (3, 3) and t finite (3,), got {R.shape} and {t.shape}")
+    return R, t
+
+
+def check_sample(sample: Sample, name: str = "sample") -> None:
+    """Raise ValueError (naming the field) unless ``sample`` is well-formed for writing."""
+    image = sample.image
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        got = f"{getattr(image, 'dtype', None)} {getattr(image, 'shape', None)}"
+        raise ValueError(f"{name}.image must be uint8 (H, W, 3), got {got}")
+    check_intrinsics(sample.K, f"{name}.K")
+    hw = image.shape[:2]
+    for k, inst in enumerate(sample.instances):
+        where = f"{name}.instances[{k}]"
+        check_pose(inst.R, inst.t, where)
+        mask = np.asarray(inst.mask_visib)
+        if mask.shape != hw:
+            raise ValueError(f"{where}.mask_visib must have the image's shape {hw}, got {mask.shape}")
+        if not 0.0 <= inst.visib_fract <= 1.0:
+            raise ValueError(f"{where}.visib_fract must be in [0, 1], got {inst.visib_fract}")
+        if int(inst.obj_id) != inst.obj_id or inst.obj_id < 1:
+            raise ValueError(f"{where}.obj_id must be a positive integer, got {inst.obj_id}")
 
 
 def check_image_size(sample: Sample, expected: tuple[int, int]) -> Sample:

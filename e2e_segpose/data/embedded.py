@@ -33,7 +33,9 @@ def _painted(mesh: trimesh.Trimesh, rgb: tuple[int, int, int]) -> trimesh.Trimes
     return mesh
 
 
-def _banded(mesh: trimesh.Trimesh, base: tuple[int, int, int], band: tuple[int, int, int], period: float) -> trimesh.Trimesh:
+def _banded(
+    mesh: trimesh.Trimesh, base: tuple[int, int, int], band: tuple[int, int, int], period: float
+) -> trimesh.Trimesh:
     """Colour vertices by height: ``band`` where ``floor(z / period)`` is odd, else ``base``."""
     odd = (np.floor(mesh.vertices[:, 2] / period).astype(int) % 2) == 1
     colours = np.where(odd[:, None], np.array([*band, 255]), np.array([*base, 255]))

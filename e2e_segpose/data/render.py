@@ -5,8 +5,8 @@ platform is chosen when this module is imported, before PyOpenGL loads: ``$PYOPE
 if set, else EGL (Mesa's software EGL works without a GPU), else OSMesa when only
 ``libOSMesa`` is installed.
 
-Conventions (``DESIGN.md``): poses are object-to-camera ``x_cam = R @ X + t`` in metres, the
-camera is OpenCV's (x right, y down, z forward) with pixel centres at integer coordinates.
+Conventions (``docs/datasets.md``): poses are object-to-camera ``x_cam = R @ X + t`` in metres,
+the camera is OpenCV's (x right, y down, z forward) with pixel centres at integer coordinates.
 OpenGL puts pixel centres at ``+0.5`` and looks along ``-z`` with y up, so the GL camera gets
 ``cx + 0.5, cy + 0.5`` and the world frame is the OpenCV camera frame seen through a camera
 node rotated by pi about x.
@@ -22,11 +22,12 @@ One render makes two passes over the composite scene:
 :meth:`Renderer.silhouettes` gives each object's full (unoccluded, untruncated) silhouette.
 Rather than one full-frame pass per object, the objects' silhouette boxes (from the projected
 convex hull, 1 px margin) are packed into a small square atlas page (128 to 512 px, a pass
-costs about its pixel count) and rendered in one segmentation pass; moving an object's image
-by an integer pixel offset ``(du, dv)`` is the linear map ``inv(K_atlas) @ K_shifted`` of the
-camera frame (a shear that keeps depth), applied in the node's model matrix, and integer
-offsets leave rasterisation, hence the mask, unchanged. Given the composite's labels, objects
-that nothing can occlude and that lie inside the image are not rendered again at all.
+costs about its pixel count; :mod:`e2e_segpose.data.atlas` lays them out) and rendered in one
+segmentation pass; moving an object's image by an integer pixel offset ``(du, dv)`` is the
+linear map ``inv(K_atlas) @ K_shifted`` of the camera frame (a shear that keeps depth), applied
+in the node's model matrix, and integer offsets leave rasterisation, hence the mask, unchanged.
+Given the composite's labels, objects that nothing can occlude and that lie inside the image
+are not rendered again at all.
 
 GL contexts are pooled per size for the process's lifetime (see :func:`_offscreen`).
 """
@@ -57,7 +58,9 @@ GL_PLATFORM = _select_gl_platform()
 
 import pyrender  # noqa: E402  (the platform must be chosen before PyOpenGL is imported)
 
-from e2e_segpose.data.bop import check_intrinsics, check_pose, mask_bbox  # noqa: E402
+from e2e_segpose.data.atlas import Placement, Tile, atlas_pages, page_size  # noqa: E402
+from e2e_segpose.data.bop_scene import mask_bbox  # noqa: E402
+from e2e_segpose.data.checks import check_intrinsics, check_pose  # noqa: E402
 from e2e_segpose.geometry import intrinsics_matrix, pose_matrix, project, transform_points  # noqa: E402
 from e2e_segpose.objects import ObjectModel  # noqa: E402
 
@@ -350,11 +353,6 @@ def _shear(K_target: np.ndarray, K_gl: np.ndarray) -> np.ndarray:
     return M
 
 
-_ATLAS_SIDES = (128, 192, 256, 320, 384, 448, 512)
-"""Sides of the square atlas pages (one pooled GL context each); the smallest that holds all
-silhouette boxes on one page is used, since a pass costs about its pixel count."""
-
-
 @dataclass(frozen=True)
 class _Footprint:
     """An object's silhouette box ``[x0, x0 + w) x [y0, y0 + h)`` and its depth range (metres)."""
@@ -369,36 +367,6 @@ class _Footprint:
 
 def _boxes_overlap(a: _Footprint, b: _Footprint) -> bool:
     return b.x0 < a.x0 + a.w and a.x0 < b.x0 + b.w and b.y0 < a.y0 + a.h and a.y0 < b.y0 + b.h
-
-
-@dataclass(frozen=True)
-class _Tile:
-    """A rectangle ``[x0, x0 + w) x [y0, y0 + h)`` of one object's image-plane silhouette box."""
-
-    index: int
-    x0: int
-    y0: int
-    w: int
-    h: int
-
-
-def _shelf_pack(tiles: list[_Tile], width: int, height: int) -> list[list[tuple[_Tile, int, int]]]:
-    """Pack tiles (each at most ``width x height``) into pages; returns ``(tile, ax, ay)`` per page.
-
-    Tallest first, left to right on shelves, a new page when a shelf does not fit.
-    """
-    pages: list[list[tuple[_Tile, int, int]]] = []
-    x = y = shelf = 0
-    for tile in sorted(tiles, key=lambda tl: (-tl.h, tl.index)):
-        if pages and x + tile.w > width:
-            x, y, shelf = 0, y + shelf, 0
-        if not pages or y + tile.h > height:
-            pages.append([])
-            x = y = shelf = 0
-        pages[-1].append((tile, x, y))
-        x += tile.w
-        shelf = max(shelf, tile.h)
-    return pages
 
 
 class Renderer:
@@ -491,8 +459,8 @@ class Renderer:
                 fp = prints[i]
                 masks[i] = labels[fp.y0 : fp.y0 + fp.h, fp.x0 : fp.x0 + fp.w] == i
             todo = [i for i in todo if i not in free]
-        tiles = [_Tile(i, prints[i].x0, prints[i].y0, prints[i].w, prints[i].h) for i in todo]
-        for page in self._pages(tiles):
+        tiles = [Tile(i, prints[i].x0, prints[i].y0, prints[i].w, prints[i].h) for i in todo]
+        for page in atlas_pages(tiles, self.atlas_size):
             page_labels = self._render_page(page, items, K)
             for k, (tile, ax, ay) in enumerate(page):
                 fp = prints[tile.index]
@@ -514,32 +482,6 @@ class Renderer:
             return False
         nearer = [j for j, b in enumerate(prints) if j != i and b.zmin < a.zmax and _boxes_overlap(a, b)]
         return not nearer or not np.isin(labels[a.y0 : a.y0 + a.h, a.x0 : a.x0 + a.w], nearer).any()
-
-    def _pages(self, tiles: list[_Tile]) -> list[list[tuple[_Tile, int, int]]]:
-        """Lay tiles out on atlas pages: one page of the smallest side that holds them all, else
-        several of the largest; a box larger than that page is cut into page-sized tiles, each
-        alone on its page (the object drawn for one tile spills over the rest of its page)."""
-        if not tiles:
-            return []
-        if self.atlas_size is not None:
-            sides = [self.atlas_size]
-        else:
-            sides = [(s, s) for s in _ATLAS_SIDES]
-        for aw, ah in sides:
-            if all(t.w <= aw and t.h <= ah for t in tiles):
-                pages = _shelf_pack(tiles, aw, ah)
-                if len(pages) == 1:
-                    return pages
-        aw, ah = sides[-1]
-        fits = [t for t in tiles if t.w <= aw and t.h <= ah]
-        alone = [
-            [(_Tile(t.index, t.x0 + dx, t.y0 + dy, min(aw, t.w - dx), min(ah, t.h - dy)), 0, 0)]
-            for t in tiles
-            if not (t.w <= aw and t.h <= ah)
-            for dy in range(0, t.h, ah)
-            for dx in range(0, t.w, aw)
-        ]
-        return _shelf_pack(fits, aw, ah) + alone
 
     def _footprint(self, index: int, model: ObjectModel, T: np.ndarray, K: np.ndarray) -> _Footprint:
         """Image box holding every pixel the object can cover (1 px margin) and its depth range."""
@@ -572,10 +514,10 @@ class Renderer:
         return self._hulls[model]
 
     def _render_page(
-        self, page: list[tuple[_Tile, int, int]], items: list[tuple[ObjectModel, np.ndarray]], K: np.ndarray
+        self, page: list[Placement], items: list[tuple[ObjectModel, np.ndarray]], K: np.ndarray
     ) -> np.ndarray:
         """One atlas segmentation pass on the smallest page holding ``page``; labels index ``page``."""
-        size = self._page_size(page)
+        size = page_size(page, self.atlas_size)
         if size not in self._atlas:
             self._atlas[size] = _Stage(*size, self.znear, self.zfar, self.double_sided)
         stage = self._atlas[size]
@@ -594,13 +536,6 @@ class Renderer:
         finally:
             stage.release(nodes)
         return labels
-
-    def _page_size(self, page: list[tuple[_Tile, int, int]]) -> tuple[int, int]:
-        """The fixed atlas size, or the smallest square side covering the page's layout."""
-        if self.atlas_size is not None:
-            return self.atlas_size
-        extent = max(max(ax + t.w, ay + t.h) for t, ax, ay in page)
-        return next((s, s) for s in _ATLAS_SIDES if s >= extent)
 
     def close(self) -> None:
         """Drop the cached meshes; the renderer stays usable (GL contexts are pooled per process)."""

@@ -29,7 +29,12 @@ def resize_sample(sample: Sample, width: int, height: int) -> Sample:
         return sample
     image = cv2.resize(sample.image, (width, height), interpolation=cv2.INTER_LINEAR)
     instances = [
-        replace(inst, mask_visib=cv2.resize(inst.mask_visib.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool))
+        replace(
+            inst,
+            mask_visib=cv2.resize(
+                inst.mask_visib.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST
+            ).astype(bool),
+        )
         for inst in sample.instances
     ]
     K = resize_intrinsics(sample.K, width / w0, height / h0)

@@ -1,6 +1,8 @@
 """Fusion time per object: a 76 x 76 grid (608 x 608 input), 5 objects in a 640 x 480 image.
 
 The paper reports 3-4 ms per object for its fusion (B-10, TITAN X machine, CPU RANSAC).
+``estimate_poses`` times the whole fusion of one strategy; the instance detection alone, which
+evaluation shares between the strategies, is timed apart.
 Each benchmark records ``ms_per_object`` (mean time per image / 5) in ``extra_info``, and runs
 with torch's default intra-op threads and with one thread: the fusion's tensors are small, and
 on a machine whose cores are busy with other work the multi-threaded ops wait for a free core.
@@ -13,9 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-from e2e_segpose.fusion import correspondences, estimate_poses
+from e2e_segpose.estimate import estimate_poses
+from e2e_segpose.fusion.instances import detect_instances
+from e2e_segpose.fusion.selection import correspondences
 from e2e_segpose.geometry import project_points
-from test_fusion import BOX, CAMERA, GRID, IMAGE_SIZE, SyntheticOutput, cells_covering, grid_mask, make_pose
+from synthetic_outputs import BOX, CAMERA, GRID, IMAGE_SIZE, SyntheticOutput, cells_covering, grid_mask, make_pose
 
 NUM_CLASSES = 8
 NUM_OBJECTS = 5
@@ -64,4 +68,13 @@ def test_bench_b10_selection_only_per_object(benchmark, scene):
     with torch.no_grad():
         corrs = benchmark(correspondences, output, kp3d, IMAGE_SIZE, "B-10")
     assert len(corrs[0]) == NUM_OBJECTS
+    record_per_object(benchmark)
+
+
+def test_bench_detection_only_per_object(benchmark, scene):
+    """Instances alone: what every strategy shares when they are scored together."""
+    output, _ = scene
+    with torch.no_grad():
+        instances = benchmark(detect_instances, output, IMAGE_SIZE)
+    assert len(instances[0]) == NUM_OBJECTS
     record_per_object(benchmark)

@@ -8,7 +8,7 @@ import torch
 
 from e2e_segpose.losses import SegPoseLoss, pose_loss
 from e2e_segpose.model import SegPoseNet
-from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
+from e2e_segpose.train.dataset import TrainingSet, collate
 from e2e_segpose.train.finetune import E2EConfig, PoseTerm, load_e2e_recipe
 
 
@@ -54,7 +54,7 @@ def test_pose_losses_equal_the_metrics_they_train_for(symmetric):
 @pytest.fixture
 def tiny_batch(tiny_root, tiny_recipe):
     """The first two tiny images as a training batch."""
-    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.bop_dataset import BopDataset
 
     samples = BopDataset(tiny_root, "train")
     dataset = TrainingSet(samples, samples.objects, tiny_recipe(), augment=False)
@@ -78,7 +78,8 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
         criterion(model(batch.images), batch.cls, batch.kp2d).total.backward()
         opt.step()
 
-    term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=1.0 if kind == "add" else 10.0))
+    cap = 1.0 if kind == "add" else 10.0
+    term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=cap))
     opt = torch.optim.SGD(model.parameters(), lr=1e-4 if kind == "add" else 5e-4)
     losses = []
     for step in range(8):
@@ -96,7 +97,8 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
         opt.step()
     assert losses[-1] < 0.8 * losses[0], losses
     # a cap below every loss: all used instances are capped, so the pose term gives no gradient
-    capped = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=1e-9))(model(batch.images), batch)
+    capped_term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=1e-9))
+    capped = capped_term(model(batch.images), batch)
     assert capped["pose_capped"] == capped["pose_used"] > 0
 
 
@@ -119,10 +121,26 @@ def test_reprojection_pose_loss_by_hand():
     t_gt = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
     # a lateral shift of 1 cm at 1 m is 5 px for both points: 0.5 units of 10 px
     shifted = t_gt + torch.tensor([[0.01, 0.0, 0.0]], dtype=torch.float64)
-    assert float(reprojection_pose_loss(eye, shifted, eye, t_gt, points, K, torch.tensor([False]))) == pytest.approx(0.5)
+    loss = float(reprojection_pose_loss(eye, shifted, eye, t_gt, points, K, torch.tensor([False])))
+    assert loss == pytest.approx(0.5)
     # a depth error moves the projections much less than ADD would say: 0 px for the centre point
     deeper = t_gt + torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
     loss = float(reprojection_pose_loss(eye, deeper, eye, t_gt, points, K, torch.tensor([False])))
     assert loss == pytest.approx((0 + (50 - 25)) / 2 / 10)
     behind = t_gt - torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
     assert torch.isfinite(reprojection_pose_loss(eye, behind, eye, t_gt, points, K, torch.tensor([False]))).all()
+
+
+def test_pose_term_counts_every_known_instance_and_skips_small_and_unknown_ones(tiny_batch):
+    from dataclasses import replace
+
+    objects, batch = tiny_batch
+    torch.manual_seed(0)
+    output = SegPoseNet(len(objects), backbone="tiny")(batch.images)
+    known = int((batch.inst_class > 0).sum())
+    assert known > 0
+    too_small = PoseTerm(objects, (128, 96), E2EConfig(min_cells=10**6))(output, batch)
+    assert (float(too_small["pose_seen"]), float(too_small["pose_used"])) == (known, 0.0)
+    assert float(too_small["loss_pose"].detach()) == 0.0
+    unknown = replace(batch, inst_class=torch.zeros_like(batch.inst_class))
+    assert float(PoseTerm(objects, (128, 96), E2EConfig(min_cells=1))(output, unknown)["pose_seen"]) == 0.0

@@ -86,7 +86,7 @@ def test_images_of_another_size_than_the_recipe_are_refused(tiny_root, tiny_reci
 
 
 def test_warm_start_copies_the_weights_and_refuses_other_networks(tiny_root, tiny_recipe, tmp_path):
-    from e2e_segpose.data.bop import BopDataset
+    from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.model import SegPoseNet, save_checkpoint
     from e2e_segpose.train.baseline import initial_weights
 

@@ -1,0 +1,156 @@
+"""BOP object models: read and write a ``models`` folder (PLY in millimetres plus ``models_info.json``).
+
+The layout (https://bop.felk.cvut.cz/datasets/)::
+
+    ROOT/models/models_info.json          per object: diameter, min_x/y/z, size_x/y/z (mm), symmetries
+                obj_000001.ply, ...       mesh in millimetres, vertex colours or a texture
+                obj_000001.png            the texture of a textured mesh
+
+Models are in metres in memory (:class:`~e2e_segpose.objects.ObjectModel`). Problems raise
+``FileNotFoundError`` or ``ValueError`` naming the file; files are written atomically
+(:mod:`e2e_segpose.data.bop_files`).
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from e2e_segpose.data.bop_files import MM_PER_M, atomic_write_bytes, read_json, write_json_atomic
+from e2e_segpose.objects import DEFAULT_NUM_POINTS, ObjectModel
+
+__all__ = ["copy_models", "read_models", "write_models"]
+
+
+def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, bool]:
+    """Validate one ``models_info.json`` entry; returns ``(obj_id, diameter_mm, has_symmetries)``."""
+    try:
+        obj_id = int(key)
+    except ValueError:
+        raise ValueError(f"{path}: object key {key!r} is not an integer id") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: entry of object {obj_id} must be an object, got {type(value).__name__}")
+    diameter = value.get("diameter")
+    if not isinstance(diameter, (int, float)) or not np.isfinite(diameter) or diameter <= 0:
+        raise ValueError(f"{path}: object {obj_id} needs a positive 'diameter' (mm), got {diameter!r}")
+    sym = []
+    for name in ("symmetries_discrete", "symmetries_continuous"):
+        entries = value.get(name, [])
+        if not isinstance(entries, list):
+            raise ValueError(f"{path}: object {obj_id}: {name!r} must be a list")
+        sym.extend(entries)
+    return obj_id, float(diameter), bool(sym)
+
+
+def read_models(
+    models_dir: str | Path,
+    symmetric_ids: set[int] | None = None,
+    *,
+    names: dict[int, str] | None = None,
+    num_points: int = DEFAULT_NUM_POINTS,
+) -> list[ObjectModel]:
+    """Read a BOP ``models`` folder: ``obj_XXXXXX.ply`` (mm) and ``models_info.json``.
+
+    Args:
+        models_dir: the folder.
+        symmetric_ids: ids treated as symmetric; ``None`` takes the objects with any
+            ``symmetries_discrete`` or ``symmetries_continuous`` in ``models_info.json``.
+        names: optional ``obj_id -> name`` (default: the entry's ``name`` key, which
+            :func:`write_models` adds and BOP tools ignore, else ``obj_XXXXXX``).
+        num_points: surface points sampled per object for the metrics.
+
+    Returns:
+        Models in metres, sorted by id; diameters from ``models_info.json``.
+
+    Raises:
+        FileNotFoundError: the folder, ``models_info.json`` or a PLY file is missing.
+        ValueError: ``models_info.json`` is malformed or a PLY is unreadable.
+    """
+    models_dir = Path(models_dir)
+    if not models_dir.is_dir():
+        raise FileNotFoundError(f"models folder not found: {models_dir}")
+    info_path = models_dir / "models_info.json"
+    info = read_json(info_path)
+    if not isinstance(info, dict) or not info:
+        raise ValueError(f"{info_path} must map object ids to model info, got {type(info).__name__}")
+    entries = sorted(_model_info_entry(info_path, key, value) for key, value in info.items())
+    stored_names = {int(key): str(value["name"]) for key, value in info.items() if isinstance(value.get("name"), str)}
+    models = []
+    for obj_id, diameter_mm, has_sym in entries:
+        symmetric = has_sym if symmetric_ids is None else obj_id in symmetric_ids
+        name = (names or {}).get(obj_id) or stored_names.get(obj_id, f"obj_{obj_id:06d}")
+        models.append(
+            ObjectModel.load(
+                models_dir / f"obj_{obj_id:06d}.ply",
+                obj_id,
+                name,
+                unit_scale=1.0 / MM_PER_M,
+                symmetric=symmetric,
+                diameter=diameter_mm / MM_PER_M,
+                num_points=num_points,
+            )
+        )
+    return models
+
+
+def _ply_bytes(obj: ObjectModel, texture_name: str) -> tuple[bytes, bytes | None]:
+    """PLY (mm) of a model's mesh and, for textured meshes, its texture as PNG bytes."""
+    mesh = obj.mesh.copy()
+    mesh.apply_scale(MM_PER_M)
+    texture = None
+    image = getattr(getattr(mesh.visual, "material", None), "image", None) if mesh.visual.kind == "texture" else None
+    if image is not None:
+        buf = io.BytesIO()
+        image.save(buf, format="png")
+        texture = buf.getvalue()
+    data = mesh.export(file_type="ply")
+    if texture is not None:
+        data = data.replace(b"end_header", f"comment TextureFile {texture_name}\nend_header".encode(), 1)
+    return data, texture
+
+
+def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None:
+    """Write models as a BOP ``models`` folder.
+
+    Each mesh goes to ``obj_XXXXXX.ply`` in millimetres with its vertex colours (or UVs plus
+    ``obj_XXXXXX.png`` for textured meshes); ``models_info.json`` gets the diameter,
+    ``min_x/y/z`` and ``size_x/y/z`` in mm, the object's ``name`` (an extra key) and, for symmetric objects,
+    ``symmetries_continuous = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]``: the axis is a guess
+    that holds for the embedded solids of revolution (made about z), not for arbitrary objects.
+    """
+    if not objects:
+        raise ValueError("objects must not be empty")
+    ids = [o.obj_id for o in objects]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"objects have repeated ids: {ids}")
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    info: dict[str, Any] = {}
+    for obj in sorted(objects, key=lambda o: o.obj_id):
+        stem = f"obj_{obj.obj_id:06d}"
+        ply, texture = _ply_bytes(obj, f"{stem}.png")
+        if texture is not None:
+            atomic_write_bytes(models_dir / f"{stem}.png", texture)
+        atomic_write_bytes(models_dir / f"{stem}.ply", ply)
+        lo, hi = obj.mesh.vertices.min(axis=0) * MM_PER_M, obj.mesh.vertices.max(axis=0) * MM_PER_M
+        entry: dict[str, Any] = {"diameter": obj.diameter * MM_PER_M, "name": obj.name}
+        entry.update({f"min_{a}": float(v) for a, v in zip("xyz", lo)})
+        entry.update({f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)})
+        if obj.symmetric:
+            entry["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+        info[str(obj.obj_id)] = entry
+    write_json_atomic(models_dir / "models_info.json", info)
+
+
+def copy_models(src: str | Path, dst: str | Path) -> None:
+    """Copy a BOP ``models`` folder's files to ``dst``, ``models_info.json`` last (so that its
+    presence means the copy is complete)."""
+    src, dst = Path(src), Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    files = sorted((p for p in src.iterdir() if p.is_file()), key=lambda p: (p.name == "models_info.json", p.name))
+    for path in files:
+        atomic_write_bytes(dst / path.name, path.read_bytes())

@@ -1,0 +1,38 @@
+"""Strategy names and fusion settings."""
+
+from __future__ import annotations
+
+import pytest
+
+from e2e_segpose.fusion.types import FusionConfig, Strategy, parse_strategy
+
+
+def test_strategy_names_parse_case_insensitively():
+    assert parse_strategy("NF") == Strategy("NF")
+    assert parse_strategy("hc") == Strategy("HC")
+    assert parse_strategy("B-10") == Strategy("B", 10)
+    assert parse_strategy(" b-5 ") == Strategy("B", 5)
+    assert parse_strategy("Oracle") == Strategy("oracle")
+    assert str(parse_strategy("b-3")) == "B-3"
+
+
+def test_wpnp_names():
+    assert parse_strategy("wpnp") == Strategy("wpnp", 10)
+    assert parse_strategy("WPnP-5") == Strategy("wpnp", 5)
+    assert str(parse_strategy("wpnp")) == "wpnp" and str(parse_strategy("wpnp-3")) == "wpnp-3"
+
+
+@pytest.mark.parametrize("name", ["B-0", "B10", "best", "B-x", "", "NF-2"])
+def test_unknown_strategy_is_a_value_error_listing_the_valid_forms(name):
+    with pytest.raises(ValueError, match="valid forms.*NF.*HC.*B-<n>.*oracle"):
+        parse_strategy(name)
+
+
+def test_settings_are_checked_and_name_what_detection_reads():
+    with pytest.raises(ValueError, match="min_correspondences"):
+        FusionConfig(min_correspondences=3)
+    with pytest.raises(ValueError, match="radius"):
+        FusionConfig(radius=0.0)
+    # the keypoint-confidence threshold and the RANSAC settings do not change the instances
+    assert FusionConfig(conf_threshold=0.0, ransac_iterations=5).detection == FusionConfig().detection
+    assert FusionConfig(class_threshold=0.1).detection != FusionConfig().detection

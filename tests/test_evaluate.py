@@ -1,0 +1,63 @@
+"""Evaluation: estimates matched to the ground truth, and several fusion settings scored on one network pass."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from e2e_segpose.data.bop_dataset import BopDataset
+from e2e_segpose.evaluate import evaluate, match_estimates
+from e2e_segpose.fusion.types import FusionConfig, PoseEstimate
+from e2e_segpose.model import SegPoseNet
+
+
+def test_estimates_are_matched_to_the_right_instances(tiny_root):
+    dataset = BopDataset(tiny_root, "train")
+    sample, objects = dataset[0], dataset.objects
+    # perfect estimates listed in reverse order, plus one spurious estimate of an absent object
+    present = {inst.obj_id for inst in sample.instances}
+    absent = next(o.obj_id for o in objects if o.obj_id not in present)
+    estimates = [
+        PoseEstimate(i.obj_id, i.R.copy(), i.t.copy(), 1.0, 1, 8, np.arange(8)) for i in reversed(sample.instances)
+    ]
+    # a worse second estimate of the first instance's object, listed first: the better one must win
+    first = sample.instances[0]
+    estimates.insert(0, PoseEstimate(first.obj_id, first.R.copy(), first.t + 0.05, 1.0, 1, 8, np.arange(8)))
+    estimates.append(PoseEstimate(absent, np.eye(3), np.array([0, 0, 1.0]), 1.0, 1, 8, np.arange(8)))
+    results = match_estimates(sample, estimates, objects)
+    assert [r.obj_id for r in results] == [i.obj_id for i in sample.instances]
+    assert all(r.add_m == pytest.approx(0, abs=1e-12) and r.rep_px == pytest.approx(0, abs=1e-9) for r in results)
+    missed = match_estimates(sample, estimates[1:2], objects)
+    assert sum(r.detected for r in missed) == 1 and len(missed) == len(sample.instances)
+
+
+def test_settings_scored_on_one_network_pass_equal_settings_evaluated_apart(tiny_root):
+    """The demo's two keypoint-confidence thresholds (and a third setting that detects otherwise)."""
+    dataset = BopDataset(tiny_root, "train")
+    objects, samples = dataset.objects, [dataset[0], dataset[1]]
+    torch.manual_seed(0)
+    model = SegPoseNet(len(objects), backbone="tiny")
+    with torch.no_grad():  # untrained, it calls every cell background: make it see random objects instead
+        model.seg_stream.out.conv.bias[0] = -10.0
+        model.seg_stream.out.conv.weight.mul_(100.0)
+    configs = [
+        FusionConfig(class_threshold=0.0),
+        FusionConfig(class_threshold=0.0, conf_threshold=0.0),
+        FusionConfig(class_threshold=0.1, conf_threshold=0.0),
+    ]
+    strategies = ["NF", "B-10", "oracle"]
+    calls = []
+    model.register_forward_hook(lambda *_: calls.append(1))
+    together = evaluate(model, samples, objects, input_size=(128, 96), strategies=strategies, configs=configs)
+    assert len(calls) == len(samples)  # one network pass per image for all three settings
+    assert together[0].network_ms == together[1].network_ms
+    assert sum(r.detected for r in together[1].strategies["NF"].results) > 0
+    for config, scored in zip(configs, together):
+        [alone] = evaluate(model, samples, objects, input_size=(128, 96), strategies=strategies, configs=[config])
+        assert scored.images == alone.images == len(samples)
+        assert scored.keypoints.rows() == alone.keypoints.rows()
+        for name in strategies:
+            assert scored.strategies[name].results == alone.strategies[name].results, (config, name)
+    with pytest.raises(ValueError, match="configs"):
+        evaluate(model, samples, objects, input_size=(128, 96), configs=[])
