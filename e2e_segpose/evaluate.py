@@ -41,8 +41,17 @@ from e2e_segpose.metrics import (
 )
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.symmetry import canonical_pose
 
-__all__ = ["StrategyResults", "Evaluation", "evaluate", "match_estimates", "write_report", "DEFAULT_STRATEGIES"]
+__all__ = [
+    "StrategyResults",
+    "Evaluation",
+    "evaluate",
+    "oracle_truth",
+    "match_estimates",
+    "write_report",
+    "DEFAULT_STRATEGIES",
+]
 
 DEFAULT_STRATEGIES = ("NF", "HC", "B-10", "oracle")
 """The paper's Table 4 strategies."""
@@ -121,6 +130,23 @@ def match_estimates(
     return results
 
 
+def oracle_truth(
+    sample: Sample, objects: Sequence[ObjectModel], canonical: bool
+) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """``(obj_id, R, t)`` of ``sample``'s instances for the oracle: with ``canonical``, objects with a
+    ``symmetry_axis`` in their canonical pose (the one their keypoint targets were made from)."""
+    axes = {o.obj_id: o.symmetry_axis for o in objects} if canonical else {}
+    truth = []
+    for inst in sample.instances:
+        R = np.asarray(inst.R, dtype=np.float64).reshape(3, 3)
+        t = np.asarray(inst.t, dtype=np.float64).reshape(3)
+        if axes.get(inst.obj_id) is not None:
+            R_c, t_c = canonical_pose(R[None], t[None], axes[inst.obj_id])
+            R, t = R_c[0], t_c[0]
+        truth.append((inst.obj_id, R, t))
+    return truth
+
+
 def evaluate(
     model: SegPoseNet,
     samples: Sequence[Sample],
@@ -132,6 +158,7 @@ def evaluate(
     seed: int = 0,
     configs: Sequence[FusionConfig] = (FusionConfig(),),
     single_instance: bool = False,
+    canonical_symmetric: bool = False,
 ) -> list[Evaluation]:
     """Run ``model`` once on every sample and score each fusion strategy under each setting.
 
@@ -146,6 +173,9 @@ def evaluate(
         configs: fusion settings (default: the authors'), all scored on the same network
             outputs.
         single_instance: at most one instance per class (the authors' setting).
+        canonical_symmetric: the network was trained on keypoints of canonical poses (recipe
+            ``[data] canonical_symmetric``): the keypoint diagnostics and the oracle compare with
+            those. The pose metrics do not depend on it (ADD-S and symmetric REP).
 
     Returns:
         One :class:`Evaluation` per config, in order.
@@ -171,7 +201,7 @@ def evaluate(
         small = resize_sample(sample, *input_size)
         inference = infer(model, image_to_tensor(small.image)[None], device)
         try:
-            targets = make_grid_targets(small, objects)
+            targets = make_grid_targets(small, objects, canonical_symmetric=canonical_symmetric)
         except ValueError:  # e.g. an annotated instance behind the camera: no keypoint targets
             targets = None
         scored = score(
@@ -183,7 +213,7 @@ def evaluate(
             configs=configs,
             obj_ids=obj_ids,
             single_instance=single_instance,
-            ground_truth=[sample.instances],
+            ground_truth=[oracle_truth(sample, objects, canonical_symmetric)],
             seed=seed,
         )
         for evaluation, estimates in zip(evaluations, scored):

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from e2e_segpose.symmetry import SymmetryAxis
+
 __all__ = ["ObjectModel", "bbox_corners", "mesh_diameter", "DEFAULT_NUM_POINTS"]
 
 DEFAULT_NUM_POINTS = 2000
@@ -63,6 +65,9 @@ class ObjectModel:
         keypoints: ``(N, 3)`` float64 3D keypoints in metres (default: bbox corners).
         diameter: largest distance between two model points, metres.
         symmetric: whether the metrics treat the object as symmetric (ADD-S).
+        symmetry_axis: the axis of a continuous rotational symmetry, if the object has one
+            (``None`` otherwise); training may then use canonical poses
+            (:func:`e2e_segpose.symmetry.canonical_pose`).
     """
 
     obj_id: int
@@ -72,6 +77,7 @@ class ObjectModel:
     keypoints: np.ndarray = field(repr=False)
     diameter: float
     symmetric: bool = False
+    symmetry_axis: SymmetryAxis | None = None
 
     def __post_init__(self) -> None:
         for name in ("points", "keypoints"):
@@ -95,6 +101,7 @@ class ObjectModel:
         name: str | None = None,
         *,
         symmetric: bool = False,
+        symmetry_axis: SymmetryAxis | None = None,
         diameter: float | None = None,
         keypoints: np.ndarray | None = None,
         num_points: int = DEFAULT_NUM_POINTS,
@@ -118,6 +125,7 @@ class ObjectModel:
             keypoints=kps,
             diameter=float(diameter) if diameter is not None else mesh_diameter(mesh.vertices),
             symmetric=bool(symmetric),
+            symmetry_axis=symmetry_axis,
         )
 
     @classmethod
@@ -132,7 +140,7 @@ class ObjectModel:
     ) -> "ObjectModel":
         """Load a PLY/OBJ mesh file; ``unit_scale`` converts file units to metres (BOP: mm -> 0.001).
 
-        Extra keyword arguments (``symmetric``, ``diameter`` in metres, ``keypoints``, ``num_points``,
+        Extra keyword arguments (``symmetric``, ``symmetry_axis``, ``diameter`` in metres, ``keypoints``, ``num_points``,
         ``seed``) go to :meth:`from_mesh`.
 
         Raises:

@@ -38,6 +38,11 @@ class TrainedModel:
         return int(data["input_width"]), int(data["input_height"])
 
     @property
+    def canonical_symmetric(self) -> bool:
+        """Whether the keypoint targets were made from canonical poses (recipe ``[data] canonical_symmetric``)."""
+        return bool(self.recipe["data"].get("canonical_symmetric", False))
+
+    @property
     def image_size(self) -> tuple[int, int]:
         """Expected image ``(W, H)`` from the recipe."""
         data = self.recipe["data"]

@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
             strategies=strategies,
             device=device,
             configs=[FusionConfig(conf_threshold=args.conf_threshold)],
+            canonical_symmetric=trained.canonical_symmetric,
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]

@@ -95,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
         strategies=strategies,
         device=device,
         configs=[FusionConfig(), FusionConfig(conf_threshold=args.relaxed_conf)],
+        canonical_symmetric=trained.canonical_symmetric,
     )
     summary = write_report(authors, report)
     write_report(relaxed, report / "relaxed")

@@ -47,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         single_instance=args.single_instance,
         configs=[FusionConfig(conf_threshold=args.conf_threshold)],
+        canonical_symmetric=trained.canonical_symmetric,
     )
     summary = write_report(evaluation, args.out)
     print((Path(args.out) / "summary.md").read_text())

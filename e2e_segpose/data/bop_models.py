@@ -22,12 +22,25 @@ import numpy as np
 
 from e2e_segpose.data.bop_files import MM_PER_M, atomic_write_bytes, read_json, write_json_atomic
 from e2e_segpose.objects import DEFAULT_NUM_POINTS, ObjectModel
+from e2e_segpose.symmetry import SymmetryAxis
 
 __all__ = ["copy_models", "read_models", "write_models"]
 
 
-def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, bool]:
-    """Validate one ``models_info.json`` entry; returns ``(obj_id, diameter_mm, has_symmetries)``."""
+def _continuous_axis(path: Path, obj_id: int, entries: list) -> SymmetryAxis | None:
+    """The first ``symmetries_continuous`` entry as a :class:`SymmetryAxis` (offset mm -> m), or ``None``."""
+    if not entries:
+        return None
+    entry = entries[0]
+    try:
+        axis = np.asarray(entry["axis"], dtype=np.float64)
+        return SymmetryAxis(direction=axis, origin=np.asarray(entry["offset"], dtype=np.float64) / MM_PER_M)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: object {obj_id}: bad 'symmetries_continuous' entry {entry!r} ({exc})") from None
+
+
+def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, bool, SymmetryAxis | None]:
+    """Validate one ``models_info.json`` entry: ``(obj_id, diameter_mm, has_symmetries, continuous axis)``."""
     try:
         obj_id = int(key)
     except ValueError:
@@ -43,7 +56,7 @@ def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, boo
         if not isinstance(entries, list):
             raise ValueError(f"{path}: object {obj_id}: {name!r} must be a list")
         sym.extend(entries)
-    return obj_id, float(diameter), bool(sym)
+    return obj_id, float(diameter), bool(sym), _continuous_axis(path, obj_id, value.get("symmetries_continuous", []))
 
 
 def read_models(
@@ -77,10 +90,10 @@ def read_models(
     info = read_json(info_path)
     if not isinstance(info, dict) or not info:
         raise ValueError(f"{info_path} must map object ids to model info, got {type(info).__name__}")
-    entries = sorted(_model_info_entry(info_path, key, value) for key, value in info.items())
+    entries = sorted((_model_info_entry(info_path, key, value) for key, value in info.items()), key=lambda e: e[0])
     stored_names = {int(key): str(value["name"]) for key, value in info.items() if isinstance(value.get("name"), str)}
     models = []
-    for obj_id, diameter_mm, has_sym in entries:
+    for obj_id, diameter_mm, has_sym, axis in entries:
         symmetric = has_sym if symmetric_ids is None else obj_id in symmetric_ids
         name = (names or {}).get(obj_id) or stored_names.get(obj_id, f"obj_{obj_id:06d}")
         models.append(
@@ -90,6 +103,7 @@ def read_models(
                 name,
                 unit_scale=1.0 / MM_PER_M,
                 symmetric=symmetric,
+                symmetry_axis=axis if symmetric else None,
                 diameter=diameter_mm / MM_PER_M,
                 num_points=num_points,
             )
@@ -118,9 +132,9 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
 
     Each mesh goes to ``obj_XXXXXX.ply`` in millimetres with its vertex colours (or UVs plus
     ``obj_XXXXXX.png`` for textured meshes); ``models_info.json`` gets the diameter,
-    ``min_x/y/z`` and ``size_x/y/z`` in mm, the object's ``name`` (an extra key) and, for symmetric objects,
-    ``symmetries_continuous = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]``: the axis is a guess
-    that holds for the embedded solids of revolution (made about z), not for arbitrary objects.
+    ``min_x/y/z`` and ``size_x/y/z`` in mm, the object's ``name`` (an extra key) and
+    ``symmetries_continuous``: the object's ``symmetry_axis`` (offset in mm), or, for a symmetric
+    object without one, ``[{"axis": [0, 0, 1], "offset": [0, 0, 0]}]``, a guess.
     """
     if not objects:
         raise ValueError("objects must not be empty")
@@ -140,7 +154,12 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
         entry: dict[str, Any] = {"diameter": obj.diameter * MM_PER_M, "name": obj.name}
         entry.update({f"min_{a}": float(v) for a, v in zip("xyz", lo)})
         entry.update({f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)})
-        if obj.symmetric:
+        if obj.symmetry_axis is not None:
+            axis = obj.symmetry_axis
+            entry["symmetries_continuous"] = [
+                {"axis": axis.direction.tolist(), "offset": (axis.origin * MM_PER_M).tolist()}
+            ]
+        elif obj.symmetric:
             entry["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
         info[str(obj.obj_id)] = entry
     write_json_atomic(models_dir / "models_info.json", info)

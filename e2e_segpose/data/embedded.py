@@ -2,8 +2,8 @@
 
 They stand in for Occluded-LINEMOD when no real dataset is at hand (``make demo`` uses them).
 Sizes are of Occluded-LINEMOD's order (diameters 10 to 25 cm); each has its own colour and
-shape. ``can`` and ``bowl`` are solids of revolution with rotationally symmetric colouring, so
-they are flagged symmetric (ADD-S); the other four are asymmetric in shape and colour.
+shape. ``can`` and ``bowl`` are solids of revolution about their z axis with rotationally
+symmetric colouring, so they are flagged symmetric (ADD-S) with that axis; the other four are asymmetric in shape and colour.
 
 | id | name   | shape                              | symmetric |
 |----|--------|------------------------------------|-----------|
@@ -24,6 +24,7 @@ import numpy as np
 import trimesh
 
 from e2e_segpose.objects import DEFAULT_NUM_POINTS, ObjectModel
+from e2e_segpose.symmetry import SymmetryAxis
 
 __all__ = ["EMBEDDED_OBJECTS", "embedded_objects"]
 
@@ -136,10 +137,21 @@ EMBEDDED_OBJECTS: tuple[tuple[int, str, Callable[[], trimesh.Trimesh], bool], ..
 """``(obj_id, name, mesh builder, symmetric)`` for each embedded object, in id order."""
 
 
+_Z_AXIS = SymmetryAxis(direction=np.array([0.0, 0.0, 1.0]), origin=np.zeros(3))
+"""The symmetry axis of the solids of revolution (made about z through the origin)."""
+
+
 @lru_cache(maxsize=4)
 def _build(num_points: int) -> tuple[ObjectModel, ...]:
     return tuple(
-        ObjectModel.from_mesh(build(), obj_id, name, symmetric=symmetric, num_points=num_points)
+        ObjectModel.from_mesh(
+            build(),
+            obj_id,
+            name,
+            symmetric=symmetric,
+            symmetry_axis=_Z_AXIS if symmetric else None,
+            num_points=num_points,
+        )
         for obj_id, name, build, symmetric in EMBEDDED_OBJECTS
     )
 

@@ -37,6 +37,7 @@ from e2e_segpose.data.sample import Sample
 from e2e_segpose.geometry import project, transform_points
 from e2e_segpose.model.output import KEYPOINT_SCALE
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.symmetry import canonical_pose
 
 __all__ = [
     "GridTargets",
@@ -149,8 +150,13 @@ def _known_masks(sample: Sample, classes: dict[int, int]) -> tuple[np.ndarray, n
     return stacked, np.asarray(index, dtype=np.int64), np.asarray(labels, dtype=np.int64)
 
 
-def _project_keypoints(sample: Sample, index: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-    """Project keypoints ``(I, N, 3)`` of ``sample.instances[index]`` with their poses: ``(I, N, 2)`` pixels.
+def _project_keypoints(
+    sample: Sample, index: np.ndarray, models: Sequence[ObjectModel], canonical_symmetric: bool
+) -> np.ndarray:
+    """Project the keypoints of ``models[i]`` with the pose of ``sample.instances[index[i]]``: ``(I, N, 2)`` pixels.
+
+    With ``canonical_symmetric``, an object with a ``symmetry_axis`` is posed canonically
+    (:func:`e2e_segpose.symmetry.canonical_pose`) first.
 
     Raises:
         ValueError: a keypoint lies at or behind the camera plane (depth <= 0).
@@ -158,6 +164,12 @@ def _project_keypoints(sample: Sample, index: np.ndarray, keypoints: np.ndarray)
     insts = [sample.instances[i] for i in index]
     R = np.stack([np.asarray(inst.R, dtype=np.float64).reshape(3, 3) for inst in insts])  # (I, 3, 3)
     t = np.stack([np.asarray(inst.t, dtype=np.float64).reshape(3) for inst in insts])  # (I, 3)
+    if canonical_symmetric:
+        for i, model in enumerate(models):
+            if model.symmetry_axis is not None:
+                R_i, t_i = canonical_pose(R[i : i + 1], t[i : i + 1], model.symmetry_axis)
+                R[i], t[i] = R_i[0], t_i[0]
+    keypoints = np.stack([model.keypoints for model in models])  # (I, N, 3)
     cam = transform_points(R, t, keypoints)
     behind = (cam[..., 2] <= 0).any(axis=1)
     if behind.any():
@@ -186,6 +198,7 @@ def make_grid_targets(
     objects: Sequence[ObjectModel],
     stride: int = DEFAULT_STRIDE,
     min_coverage: float = DEFAULT_MIN_COVERAGE,
+    canonical_symmetric: bool = False,
 ) -> GridTargets:
     """Per-cell class, instance and keypoint targets of ``sample`` (rule in the module docstring).
 
@@ -197,6 +210,9 @@ def make_grid_targets(
         stride: grid cell size in pixels.
         min_coverage: in ``(0, 1]``; cells whose visible known-object coverage is below it are
             background.
+        canonical_symmetric: project the keypoints of objects with a ``symmetry_axis`` from their
+            canonical pose (:func:`e2e_segpose.symmetry.canonical_pose`), so that they follow from
+            the image; off, the annotated pose (the paper).
 
     Returns:
         :class:`GridTargets` on the ``(H / stride, W / stride)`` grid.
@@ -230,8 +246,8 @@ def make_grid_targets(
     used = np.unique(winner[foreground])  # instances that label at least one cell
     pixels = np.zeros((len(masks), n, 2))
     if len(used):
-        keypoints = np.stack([objects[labels[u] - 1].keypoints for u in used])  # (U, N, 3)
-        pixels[used] = _project_keypoints(sample, index[used], keypoints)
+        models = [objects[labels[u] - 1] for u in used]
+        pixels[used] = _project_keypoints(sample, index[used], models, canonical_symmetric)
     units = pixels / np.array([w, h], dtype=np.float64) * KEYPOINT_SCALE
 
     # one extra leading row for background so a single gather fills the whole grid

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from bop_layouts import write_lmo
 
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.bop_models import read_models, write_models
+from e2e_segpose.symmetry import SymmetryAxis
 
 
 @pytest.fixture
@@ -43,6 +45,7 @@ def test_models_round_trip(tmp_path, objects):
     back = read_models(tmp_path / "models")
     for a, b in zip(objects, back):
         assert (a.obj_id, a.symmetric) == (b.obj_id, b.symmetric)
+        assert (a.symmetry_axis is None) == (b.symmetry_axis is None)
         assert b.diameter == pytest.approx(a.diameter, rel=1e-12)
         np.testing.assert_allclose(b.mesh.vertices, a.mesh.vertices, atol=1e-6)
         np.testing.assert_array_equal(b.mesh.faces, a.mesh.faces)
@@ -50,6 +53,24 @@ def test_models_round_trip(tmp_path, objects):
         np.testing.assert_allclose(b.keypoints, a.keypoints, atol=1e-6)
         assert info[str(a.obj_id)]["diameter"] == pytest.approx(a.diameter * 1000)
         np.testing.assert_allclose(info[str(a.obj_id)]["min_x"], a.mesh.vertices[:, 0].min() * 1000)
+
+
+def test_symmetry_axis_round_trip_in_millimetres(tmp_path, objects):
+    """A continuous symmetry about a tilted axis off the origin survives write and read (offset in mm)."""
+    axis = SymmetryAxis(direction=np.array([0.0, 0.6, 0.8]), origin=np.array([0.01, -0.02, 0.005]))
+    tilted = replace(objects[0], symmetry_axis=axis)
+    write_models([tilted], tmp_path / "models")
+    info = json.loads((tmp_path / "models" / "models_info.json").read_text())
+    np.testing.assert_allclose(info["1"]["symmetries_continuous"][0]["offset"], [10.0, -20.0, 5.0])
+    [back] = read_models(tmp_path / "models")
+    np.testing.assert_allclose(back.symmetry_axis.direction, axis.direction)
+    np.testing.assert_allclose(back.symmetry_axis.origin, axis.origin)
+    [plain] = read_models(tmp_path / "models", symmetric_ids=set())  # a recipe that says "not symmetric"
+    assert plain.symmetry_axis is None
+    info["1"]["symmetries_continuous"] = [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]
+    (tmp_path / "models" / "models_info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="symmetries_continuous"):
+        read_models(tmp_path / "models")
 
 
 def test_textured_model_round_trip(tmp_path):

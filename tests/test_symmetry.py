@@ -1,0 +1,134 @@
+"""Canonical poses of continuously symmetric objects: same image, keypoints fixed by the image."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from e2e_segpose.data.embedded import embedded_objects
+from e2e_segpose.data.sample import Instance, Sample
+from e2e_segpose.data.targets import make_grid_targets
+from e2e_segpose.evaluate import oracle_truth
+from e2e_segpose.geometry import project, transform_points
+from e2e_segpose.symmetry import SymmetryAxis, axis_rotation, canonical_pose
+
+
+@pytest.fixture
+def axis() -> SymmetryAxis:
+    rng = np.random.default_rng(3)
+    return SymmetryAxis(direction=rng.normal(size=3), origin=rng.normal(size=3) * 0.05)
+
+
+def _poses(count: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(count, random_state=seed).as_matrix()
+    return R, rng.normal(size=(count, 3)) * 0.1 + np.array([0.0, 0.0, 1.0])
+
+
+def _symmetric_equivalent(R, t, axis, angle):
+    S = axis_rotation(axis.direction, angle)
+    return R @ S, t + R @ (axis.origin - S @ axis.origin)
+
+
+def test_axis_rotation_is_rodrigues():
+    direction = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    expected = Rotation.from_rotvec(0.8 * direction).as_matrix()
+    np.testing.assert_allclose(axis_rotation(direction, np.array(0.8)), expected, atol=1e-12)
+
+
+def test_canonical_pose_renders_the_same(axis):
+    """Points on the axis, and every rotation of a point about it, land where they did."""
+    R, t = _poses(6)
+    R_c, t_c = canonical_pose(R, t, axis)
+    on_axis = axis.origin + np.outer(np.linspace(-0.1, 0.1, 5), axis.direction)
+    np.testing.assert_allclose(transform_points(R_c[:, None], t_c[:, None], on_axis), transform_points(R[:, None], t[:, None], on_axis), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R_c), 1.0, atol=1e-12)
+    relative = np.transpose(R, (0, 2, 1)) @ R_c  # a rotation about the axis: keeps its direction
+    np.testing.assert_allclose(relative @ axis.direction, np.broadcast_to(axis.direction, (6, 3)), atol=1e-12)
+
+
+def test_equivalent_poses_share_one_canonical_pose(axis):
+    R, t = _poses(6)
+    R_c, t_c = canonical_pose(R, t, axis)
+    for angle in (0.3, -2.0, np.pi):
+        R_c2, t_c2 = canonical_pose(*_symmetric_equivalent(R, t, axis, angle), axis)
+        np.testing.assert_allclose(R_c2, R_c, atol=1e-12)
+        np.testing.assert_allclose(t_c2, t_c, atol=1e-12)
+
+
+def test_camera_lands_on_the_reference_half_plane(axis):
+    R, t = _poses(6)
+    R_c, t_c = canonical_pose(R, t, axis)
+    camera = -np.einsum("ikj,ik->ij", R_c, t_c) - axis.origin
+    off_axis = camera - (camera @ axis.direction)[:, None] * axis.direction
+    np.testing.assert_allclose(np.cross(off_axis, axis.reference), 0.0, atol=1e-12)
+    assert (off_axis @ axis.reference > 0).all()
+
+
+def test_camera_on_the_axis_keeps_the_pose():
+    axis = SymmetryAxis(direction=np.array([0.0, 0.0, 1.0]), origin=np.zeros(3))
+    R, t = np.eye(3)[None], np.array([[0.0, 0.0, 1.0]])
+    R_c, t_c = canonical_pose(R, t, axis)
+    np.testing.assert_allclose(R_c, R)
+    np.testing.assert_allclose(t_c, t)
+
+
+@pytest.mark.parametrize("direction", [np.zeros(3), np.array([np.nan, 0.0, 1.0]), np.ones(2)])
+def test_bad_axis_is_refused(direction):
+    with pytest.raises(ValueError, match="SymmetryAxis"):
+        SymmetryAxis(direction=direction, origin=np.zeros(3))
+
+
+def test_canonical_pose_checks_shapes(axis):
+    with pytest.raises(ValueError, match="R must be"):
+        canonical_pose(np.eye(3), np.zeros(3), axis)
+
+
+def test_grid_targets_of_a_symmetric_object_follow_the_image():
+    """Two annotations of one image of the can (poses a symmetry apart) give one set of targets
+    with ``canonical_symmetric``, two different ones without."""
+    can = embedded_objects(num_points=200)[0]
+    assert can.symmetric and can.symmetry_axis is not None
+    R = Rotation.from_euler("xz", [100, 30], degrees=True).as_matrix()
+    t = np.array([0.01, -0.02, 0.6])
+    K = np.array([[300.0, 0, 80], [0, 300, 64], [0, 0, 1]])
+    centre = project(t[None], K)[0]
+    mask = np.zeros((128, 160), bool)
+    mask[int(centre[1]) - 20 : int(centre[1]) + 20, int(centre[0]) - 12 : int(centre[0]) + 12] = True
+    image = np.zeros((128, 160, 3), np.uint8)
+    R2, t2 = _symmetric_equivalent(R[None], t[None], can.symmetry_axis, 1.1)
+
+    def targets(rotation, translation, canonical):
+        sample = Sample(image=image, K=K, instances=[Instance(obj_id=can.obj_id, R=rotation, t=translation, mask_visib=mask)])
+        return make_grid_targets(sample, [can], canonical_symmetric=canonical)
+
+    plain = [targets(R, t, False), targets(R2[0], t2[0], False)]
+    canonical = [targets(R, t, True), targets(R2[0], t2[0], True)]
+    fg = plain[0].cls > 0
+    assert fg.sum() > 4
+    assert np.abs(plain[0].kp2d[fg] - plain[1].kp2d[fg]).max() > 0.05  # regression units
+    np.testing.assert_allclose(canonical[0].kp2d[fg], canonical[1].kp2d[fg], atol=1e-5)
+    np.testing.assert_array_equal(canonical[0].cls, plain[0].cls)
+
+
+def test_oracle_truth_poses_symmetric_objects_canonically():
+    objects = embedded_objects(num_points=200)
+    can, carton = objects[0], objects[2]
+    R = Rotation.from_euler("xz", [70, 40], degrees=True).as_matrix()
+    t = np.array([0.0, 0.0, 0.7])
+    mask = np.zeros((8, 8), bool)
+    sample = Sample(
+        image=np.zeros((8, 8, 3), np.uint8),
+        K=np.eye(3),
+        instances=[Instance(obj_id=o.obj_id, R=R, t=t, mask_visib=mask) for o in (can, carton)],
+    )
+    plain = oracle_truth(sample, objects, canonical=False)
+    canonical = oracle_truth(sample, objects, canonical=True)
+    R_can, t_can = canonical_pose(R[None], t[None], can.symmetry_axis)
+    np.testing.assert_allclose(canonical[0][1], R_can[0])
+    np.testing.assert_allclose(canonical[0][2], t_can[0])
+    assert not np.allclose(canonical[0][1], R)
+    for obj_id, R_i, t_i in (plain[0], plain[1], canonical[1]):  # the asymmetric carton keeps its pose
+        np.testing.assert_allclose(R_i, R)
+        np.testing.assert_allclose(t_i, t)
