@@ -19,14 +19,26 @@ from tqdm import tqdm
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_weights
 from e2e_segpose.losses import SegPoseLoss
-from e2e_segpose.model import SegPoseNet, load_checkpoint
+from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.pipeline import object_records, select_device
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import CHECKPOINT_NAME, TrainingRun, fit
 from e2e_segpose.train.recipe import OptimConfig, Recipe
 
-__all__ = ["train_baseline", "step_decay", "make_optimizer", "paper_loss", "training_run", "epoch_loader", "training_class_weights", "initial_weights", "first_camera"]
+__all__ = [
+    "train_baseline",
+    "training_forward",
+    "prepare_model",
+    "step_decay",
+    "make_optimizer",
+    "paper_loss",
+    "training_run",
+    "epoch_loader",
+    "training_class_weights",
+    "initial_weights",
+    "first_camera",
+]
 
 
 def step_decay(optim: OptimConfig) -> Callable[[int], float]:
@@ -41,6 +53,24 @@ def make_optimizer(parameters, optim: OptimConfig) -> torch.optim.Optimizer:
     if optim.optimizer == "adam":
         return torch.optim.Adam(params, lr=optim.lr, betas=(optim.momentum, 0.999), weight_decay=optim.weight_decay)
     return torch.optim.SGD(params, lr=optim.lr, momentum=optim.momentum, weight_decay=optim.weight_decay)
+
+
+def training_forward(model: SegPoseNet, images: torch.Tensor, optim: OptimConfig) -> SegPoseOutput:
+    """``model(images)`` as the recipe trains it: channels-last memory and bfloat16 autocast if asked.
+
+    The outputs come back in float32 whatever the precision, so the losses are float32. Both
+    settings change speed, not the network: the weights stay float32 and load as any others.
+    """
+    if optim.channels_last:
+        images = images.contiguous(memory_format=torch.channels_last)
+    with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=optim.precision == "bf16"):
+        output = model(images)
+    return output.float()
+
+
+def prepare_model(model: SegPoseNet, optim: OptimConfig) -> SegPoseNet:
+    """``model`` in the memory format the recipe trains in (channels-last if ``optim.channels_last``)."""
+    return model.to(memory_format=torch.channels_last) if optim.channels_last else model
 
 
 def paper_loss(recipe: Recipe, class_weights: torch.Tensor) -> SegPoseLoss:
@@ -142,12 +172,12 @@ def train_baseline(
     continuing = resume and (out_dir / CHECKPOINT_NAME).is_file()
     if init is not None and not continuing:
         initial_weights(model, init, objects)
-    model = model.to(dev)
+    model = prepare_model(model.to(dev), recipe.optim)
     criterion = paper_loss(recipe, class_weights.to(dev))
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
-        terms = criterion(model(batch.images), batch.cls, batch.kp2d)
+        terms = criterion(training_forward(model, batch.images, recipe.optim), batch.cls, batch.kp2d)
         return {"loss": terms.total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf}
 
     extra = {"class_weights": class_weights.tolist(), "camera": first_camera(samples)}

@@ -83,7 +83,7 @@ class TrainingSet(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         sample = self.prepare(index)
-        targets = make_grid_targets(sample, self.objects)
+        targets = make_grid_targets(sample, self.objects, canonical_symmetric=self.recipe.data.canonical_symmetric)
         classes = {o.obj_id: k + 1 for k, o in enumerate(self.objects)}
         return {
             "images": image_to_tensor(sample.image),

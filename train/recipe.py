@@ -6,9 +6,12 @@ Hu et al. 2019 and ``DESIGN.md``):
 ```toml
 [model]    backbone = "darknet53", num_keypoints = 8
 [data]     input_width = 608, input_height = 608, split = "train", image_width = 640, image_height = 480,
-           symmetric_ids = [10, 11]   (optional: overrides the symmetries of models_info.json)
+           symmetric_ids = [10, 11]   (optional: overrides the symmetries of models_info.json),
+           canonical_symmetric = false   (true: keypoint targets of objects with a continuous symmetry
+           axis from their canonical pose, ``e2e_segpose.symmetry``; ours, not the paper's)
 [optim]    epochs = 300, batch_size = 8, optimizer = "sgd", lr = 1e-3, momentum = 0.9, weight_decay = 5e-4,
-           lr_milestones = [0.5, 0.75, 0.9], lr_factor = 0.1, grad_clip = 0.0, num_workers = 0
+           lr_milestones = [0.5, 0.75, 0.9], lr_factor = 0.1, grad_clip = 0.0, num_workers = 0,
+           precision = "fp32" (or "bf16": autocast of the forward pass), channels_last = false
 [loss]     beta = 1.0, gamma = 1.0, tau = 2.0, focal_gamma = 2.0   (the paper gives no values; ours)
 [augment]  probabilities and ranges passed to ``e2e_segpose.data.augment.Augmenter``
 seed = 0
@@ -31,6 +34,8 @@ __all__ = ["Recipe", "ModelConfig", "DataConfig", "OptimConfig", "LossConfig", "
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
 OPTIMIZERS = ("sgd", "adam")
 """``sgd`` (the paper's: momentum and weight decay) or ``adam`` (momentum = beta1; CPU demos)."""
+PRECISIONS = ("fp32", "bf16")
+"""Training forward pass in float32 (the paper), or under bfloat16 autocast (the losses stay float32)."""
 
 
 @dataclass(frozen=True)
@@ -47,10 +52,13 @@ class DataConfig:
     image_height: int = 480
     split: str = "train"
     symmetric_ids: tuple[int, ...] | None = None
+    canonical_symmetric: bool = False
 
     def __post_init__(self) -> None:
         if self.symmetric_ids is not None:
             object.__setattr__(self, "symmetric_ids", tuple(int(i) for i in self.symmetric_ids))
+        if not isinstance(self.canonical_symmetric, bool):
+            raise ValueError(f"recipe [data] canonical_symmetric must be true or false, got {self.canonical_symmetric!r}")
         for name in ("input_width", "input_height"):
             value = getattr(self, name)
             if value <= 0 or value % 32:
@@ -72,12 +80,18 @@ class OptimConfig:
     lr_factor: float = 0.1
     grad_clip: float = 0.0
     num_workers: int = 0
+    precision: str = "fp32"
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
         if self.epochs <= 0 or self.batch_size <= 0:
             raise ValueError(f"recipe [optim] epochs and batch_size must be positive, got {self.epochs}, {self.batch_size}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"recipe [optim] optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if not isinstance(self.channels_last, bool):
+            raise ValueError(f"recipe [optim] channels_last must be true or false, got {self.channels_last!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"recipe [optim] precision must be one of {PRECISIONS}, got {self.precision!r}")
         if any(not 0.0 < m <= 1.0 for m in self.lr_milestones):
             raise ValueError(f"recipe [optim] lr_milestones must be fractions in (0, 1], got {self.lr_milestones}")
         object.__setattr__(self, "lr_milestones", tuple(float(m) for m in self.lr_milestones))

@@ -42,6 +42,10 @@ class SegPoseOutput:
         """``(S_h, S_w)``."""
         return int(self.seg_logits.shape[-2]), int(self.seg_logits.shape[-1])
 
+    def float(self) -> "SegPoseOutput":
+        """The same outputs as float32 tensors (e.g. after a bfloat16 autocast forward pass)."""
+        return SegPoseOutput(self.seg_logits.float(), self.kp_offsets.float(), self.conf_logits.float())
+
     def seg_probs(self) -> torch.Tensor:
         """Softmax class probabilities ``(B, K+1, S_h, S_w)``."""
         return self.seg_logits.softmax(dim=1)

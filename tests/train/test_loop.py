@@ -119,3 +119,32 @@ def test_warm_start_copies_the_weights_and_refuses_other_networks(tiny_root, tin
         initial_weights(model, first, objects[::-1])
     with pytest.raises(FileNotFoundError):
         initial_weights(model, tmp_path / "missing.pt", objects)
+
+
+def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_recipe, tmp_path):
+    """The fast CPU settings change the arithmetic, not the network: float32 outputs within bfloat16
+    rounding of the plain forward pass, float32 weights, a checkpoint that loads as any other."""
+    from dataclasses import replace
+
+    from e2e_segpose.model import SegPoseNet
+    from e2e_segpose.train.baseline import prepare_model, training_forward
+    from e2e_segpose.train.recipe import OptimConfig
+
+    torch.manual_seed(0)
+    net = SegPoseNet(3, 8, backbone="tiny").eval()
+    images = torch.rand(2, 3, 64, 96)
+    plain = training_forward(net, images, OptimConfig())
+    fast_optim = OptimConfig(precision="bf16", channels_last=True)
+    fast = training_forward(prepare_model(net, fast_optim), images, fast_optim)
+    assert fast.kp_offsets.dtype == torch.float32 and fast.seg_logits.dtype == torch.float32
+    assert net.encoder.stem.conv.weight.is_contiguous(memory_format=torch.channels_last)
+    for a, b in ((plain.seg_logits, fast.seg_logits), (plain.kp_offsets, fast.kp_offsets)):
+        assert not torch.equal(a, b)  # bfloat16 did run
+        torch.testing.assert_close(b, a, atol=0.05 * a.abs().max().item(), rtol=0.0)
+
+    recipe = tiny_recipe(epochs=2)
+    recipe = replace(recipe, optim=replace(recipe.optim, precision="bf16", channels_last=True))
+    history = train_baseline(recipe, tiny_root, tmp_path / "fast")
+    assert history[-1]["loss"] < history[0]["loss"]
+    model, _ = load_checkpoint(tmp_path / "fast" / "checkpoint.pt")
+    assert all(p.dtype == torch.float32 for p in model.parameters())

@@ -40,3 +40,19 @@ def test_unknown_keys_and_bad_sizes_are_errors(tmp_path):
         load_recipe(bad)
     with pytest.raises(FileNotFoundError, match="nope"):
         load_recipe("nope")
+
+
+@pytest.mark.parametrize(
+    "table, key, value",
+    [("optim", "precision", "fp16"), ("optim", "channels_last", "yes"), ("data", "canonical_symmetric", 1)],
+)
+def test_bad_compute_and_target_settings_are_errors(table, key, value):
+    with pytest.raises(ValueError, match=key):
+        Recipe.from_dict({table: {key: value}})
+
+
+def test_paper_recipes_keep_the_paper_settings():
+    """Float32, plain memory layout and annotated poses, unless a recipe asks otherwise."""
+    for name in ("lmo", "ycbv"):
+        r = load_recipe(name)
+        assert (r.optim.precision, r.optim.channels_last, r.data.canonical_symmetric) == ("fp32", False, False)
