@@ -24,7 +24,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("demo", help="synthesise, train, evaluate and report on the embedded objects")
     parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     parser.add_argument("--recipe", default="demo", help="training recipe (default demo)")
-    parser.add_argument("--n-train", type=int, default=1000, help="training images (default 1000)")
+    parser.add_argument(
+        "--n-train", type=int, default=3000, help="training images, synthesised only to train (default 3000)"
+    )
     parser.add_argument("--n-test", type=int, default=300, help="held-out test images (default 300)")
     parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     add_rotations_argument(parser, default="upright")
@@ -68,15 +70,16 @@ def run(args: argparse.Namespace) -> int:
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
     size = dict(width=recipe.data.image_width, height=recipe.data.image_height, rotations=args.rotations)
     data = out / "data"
+    checkpoint = out / "train" / CHECKPOINT_NAME
+    if args.pretrained is not None and not checkpoint.exists():  # a bad file is found before the synthesis
+        install_pretrained(args.pretrained, out / "train", recipe.to_dict())
     print(f"[1/3] synthetic data in {data}")
-    generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
+    if args.pretrained is None:
+        generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
     generate_split(data, "test", n=args.n_test, seed=1, occlusion="heavy", workers=args.workers, **size)
 
-    checkpoint = out / "train" / CHECKPOINT_NAME
     if args.pretrained is not None:
         print(f"[2/3] using the pretrained {args.pretrained} (recipe {recipe.name!r}) in {out / 'train'}")
-        if not checkpoint.exists():
-            install_pretrained(args.pretrained, out / "train", recipe.to_dict())
     else:
         print(f"[2/3] training {recipe.model.backbone} with recipe {recipe.name!r} in {out / 'train'}")
         train_baseline(recipe, data, out / "train", resume=checkpoint.exists(), device=args.device)
@@ -119,10 +122,15 @@ def run(args: argparse.Namespace) -> int:
 def write_readme(report, summary: dict, recipe_name: str, args: argparse.Namespace) -> None:
     """``report/README.md``: what each file holds, the summary table and the timings."""
     timings = summary["timings"]
+    trained_on = (
+        f"{args.n_train} synthetic images"
+        if args.pretrained is None
+        else f"the synthetic images of its own training run (installed from `{args.pretrained}`)"
+    )
     text = (
         "# e2e-segpose demo report\n\n"
-        f"Tiny SegPoseNet trained with the `{recipe_name}` recipe on {args.n_train} synthetic images of the "
-        f"six embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and "
+        f"Tiny SegPoseNet trained with the `{recipe_name}` recipe on {trained_on} of the six "
+        f"embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and "
         "ADD-0.1d in % (ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
         + "With the authors' fusion thresholds (class probability 0.3, keypoint confidence 0.5):\n\n"
         + (report / "summary.md").read_text()
