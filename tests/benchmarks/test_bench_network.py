@@ -1,4 +1,4 @@
-"""Network speed on CPU: inference at the paper's 608x608 and at demo size, one tiny training step.
+"""Network speed on CPU: inference at the paper's 608x608 and at demo size (training: test_bench_train.py).
 
 The paper reports about 30 ms per 608x608 image for the darknet53 network on an NVIDIA TITAN X
 (22 FPS with fusion); these CPU numbers are for comparison beside it, not a reproduction.
@@ -36,28 +36,3 @@ def test_bench_darknet53_forward_608(benchmark):
 @pytest.mark.parametrize("size", [608, 256])
 def test_bench_tiny_forward(benchmark, size):
     _forward(benchmark, "tiny", size, rounds=10)
-
-
-def test_bench_tiny_train_step_batch8_256(benchmark):
-    """Forward, backward and SGD step of the tiny network, batch 8 at 256x256, stand-in losses."""
-    torch.manual_seed(0)
-    model = SegPoseNet(8, backbone="tiny").train()
-    optimizer = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9, weight_decay=5e-4)
-    images = torch.rand(8, 3, 256, 256)
-    labels = torch.randint(0, 9, (8, 32, 32))
-
-    def step() -> float:
-        out = model(images)
-        loss = (
-            torch.nn.functional.cross_entropy(out.seg_logits, labels)
-            + out.kp_offsets.abs().mean()
-            + out.confidences().mean()
-        )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        return loss.item()
-
-    benchmark.extra_info.update(backbone="tiny", input="256x256", batch=8, threads=torch.get_num_threads())
-    loss = benchmark.pedantic(step, rounds=5, iterations=1, warmup_rounds=1)
-    assert loss == loss  # finite, not NaN
