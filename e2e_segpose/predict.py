@@ -15,6 +15,7 @@ from e2e_segpose.data.resize import resize_intrinsics
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.estimate import infer, score
 from e2e_segpose.model import SegPoseNet, load_checkpoint
+from e2e_segpose.model.checkpoint import ObjectRecord
 from e2e_segpose.objects import bbox_corners
 from e2e_segpose.visualize import figure_row
 
@@ -27,7 +28,7 @@ class Predictor:
 
     Attributes:
         network: the trained ``SegPoseNet`` (eval mode).
-        objects: the checkpoint's object records (``obj_id``, ``name``, ``keypoints``...).
+        objects: the checkpoint's object records, class ``k`` = ``objects[k - 1]``.
         input_size: network input ``(W, H)``.
         K: ``(3, 3)`` camera of the images.
         image_size: ``(W, H)`` the images must have (the camera's).
@@ -35,7 +36,7 @@ class Predictor:
     """
 
     network: SegPoseNet
-    objects: list[dict[str, Any]]
+    objects: list[ObjectRecord]
     input_size: tuple[int, int]
     K: np.ndarray
     image_size: tuple[int, int]
@@ -50,24 +51,21 @@ class Predictor:
         device: str = "cpu",
     ) -> "Predictor":
         """Load ``path``; the camera defaults to the training images' (stored in the checkpoint)."""
-        network, meta = load_checkpoint(path, map_location=device)
-        recipe = meta.get("recipe") or {}
-        camera = (meta.get("extra") or {}).get("camera")
+        checkpoint = load_checkpoint(path, map_location=device)
         if K is None:
             if image_size is not None:
                 raise ValueError(
                     "image_size is only used with K; without K the checkpoint's camera and its size are used"
                 )
-            if camera is None:
+            if checkpoint.camera is None:
                 raise ValueError(f"{path} stores no camera: pass one (--camera fx,fy,cx,cy)")
-            K, image_size = np.asarray(camera["K"], dtype=np.float64), (int(camera["width"]), int(camera["height"]))
+            K, image_size = checkpoint.camera.K, checkpoint.camera.size
         if image_size is None:
             raise ValueError("image_size: give the (W, H) the camera K refers to")
-        data = recipe["data"]
         return cls(
-            network.to(device).eval(),
-            list(meta["objects"]),
-            (int(data["input_width"]), int(data["input_height"])),
+            checkpoint.network.to(device).eval(),
+            list(checkpoint.objects),
+            checkpoint.recipe.data.input_size,
             np.asarray(K, dtype=np.float64),
             tuple(image_size),
             torch.device(device),
@@ -76,7 +74,7 @@ class Predictor:
     @property
     def keypoints_3d(self) -> np.ndarray:
         """``(K, N, 3)`` keypoints of the classes, metres."""
-        return np.asarray([o["keypoints"] for o in self.objects], dtype=np.float64)
+        return np.stack([o.keypoints for o in self.objects])
 
     def predict(
         self,
@@ -101,14 +99,14 @@ class Predictor:
             )
         small = cv2.resize(image, self.input_size, interpolation=cv2.INTER_LINEAR)
         K_small = resize_intrinsics(self.K, self.input_size[0] / w, self.input_size[1] / h)
-        ids = [int(o["obj_id"]) for o in self.objects]
+        ids = [o.obj_id for o in self.objects]
         output = infer(self.network, image_to_tensor(small)[None], self.device).output
         [scored] = score(output, self.keypoints_3d, K_small, self.input_size, [strategy], obj_ids=ids)
         [[estimates]] = scored.poses.values()
         if figure is not None:
             [[selections]] = scored.selections.values()
             labels = output.seg_logits[0].argmax(0).numpy()
-            outlines = {i: bbox_corners(np.asarray(o["keypoints"])) for i, o in zip(ids, self.objects)}
+            outlines = {o.obj_id: bbox_corners(o.keypoints) for o in self.objects}
             figure_row(
                 small,
                 labels,
@@ -121,7 +119,7 @@ class Predictor:
                 ground_truth=ground_truth,
                 title=title,
             )
-        names = {int(o["obj_id"]): o["name"] for o in self.objects}
+        names = {o.obj_id: o.name for o in self.objects}
         return [
             {
                 "obj_id": e.obj_id,

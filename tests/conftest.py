@@ -17,7 +17,7 @@ import torch  # noqa: E402
 torch.set_num_threads(int(os.environ.get("SEGPOSE_TEST_THREADS", "1")))
 
 from e2e_segpose.geometry import intrinsics_matrix  # noqa: E402
-from e2e_segpose.train.recipe import Recipe  # noqa: E402
+from e2e_segpose.recipe import Recipe  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,13 +18,14 @@ from tqdm import tqdm
 
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_weights
+from e2e_segpose.device import select_device
 from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
+from e2e_segpose.model.checkpoint import Camera, Checkpoint, ObjectRecord
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.pipeline import object_records, select_device
+from e2e_segpose.recipe import OptimConfig, Recipe
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
 from e2e_segpose.train.loop import CHECKPOINT_NAME, TrainingRun, fit
-from e2e_segpose.train.recipe import OptimConfig, Recipe
 
 __all__ = [
     "train_baseline",
@@ -79,19 +80,16 @@ def paper_loss(recipe: Recipe, class_weights: torch.Tensor) -> SegPoseLoss:
     return SegPoseLoss(class_weights, beta=loss.beta, gamma=loss.gamma, tau=loss.tau, focal_gamma=loss.focal_gamma)
 
 
-def training_run(
-    model: torch.nn.Module, recipe: Recipe, objects: Sequence[ObjectModel], out_dir: Path, extra: dict, title: str
-) -> TrainingRun:
-    """The :class:`TrainingRun` of a recipe: its optimiser, schedule, epochs, clipping and seed."""
+def training_run(checkpoint: Checkpoint, out_dir: Path, title: str) -> TrainingRun:
+    """The :class:`TrainingRun` of ``checkpoint``'s network under its recipe: the recipe's optimiser,
+    schedule, epochs, clipping and seed."""
+    recipe = checkpoint.recipe
     return TrainingRun(
-        model=model,
-        optimizer=make_optimizer(model.parameters(), recipe.optim),
+        checkpoint=checkpoint,
+        optimizer=make_optimizer(checkpoint.network.parameters(), recipe.optim),
         lr_at=step_decay(recipe.optim),
         epochs=recipe.optim.epochs,
         out_dir=out_dir,
-        recipe=recipe.to_dict(),
-        objects=object_records(objects),
-        extra=extra,
         grad_clip=recipe.optim.grad_clip,
         seed=recipe.seed,
         title=title,
@@ -150,7 +148,7 @@ def train_baseline(
     ``init`` starts from the weights of another of our checkpoints (a warm start: fresh
     optimiser and schedule, epochs counted from 1) instead of a random initialisation; its
     architecture must be the recipe's and its objects the dataset's, in the same order. Its path
-    is kept in the checkpoint (``extra["init"]``). When ``resume`` continues an existing run, its
+    is kept in the checkpoint (``Checkpoint.init``). When ``resume`` continues an existing run, its
     own checkpoint holds the weights and ``init`` is not read again.
     """
     out_dir = Path(out_dir)
@@ -180,10 +178,15 @@ def train_baseline(
         terms = criterion(training_forward(model, batch.images, recipe.optim), batch.cls, batch.kp2d)
         return {"loss": terms.total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf}
 
-    extra = {"class_weights": class_weights.tolist(), "camera": first_camera(samples)}
-    if init is not None:
-        extra["init"] = str(init)
-    run = training_run(model, recipe, objects, out_dir, extra, title=f"train {recipe.name}")
+    start = Checkpoint(
+        model,
+        recipe,
+        [ObjectRecord.of(o) for o in objects],
+        class_weights=class_weights.tolist(),
+        camera=first_camera(samples),
+        init=None if init is None else str(init),
+    )
+    run = training_run(start, out_dir, title=f"train {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
 
 
@@ -195,17 +198,18 @@ def initial_weights(model: SegPoseNet, checkpoint: str | Path, objects: Sequence
         ValueError: its architecture differs from ``model``'s, or its objects (ids, in class
             order) from ``objects``.
     """
-    source, meta = load_checkpoint(checkpoint)
-    if source.architecture != model.architecture:
-        raise ValueError(f"--init {checkpoint}: architecture {source.architecture} differs from the recipe's {model.architecture}")
-    theirs = [int(rec["obj_id"]) for rec in meta["objects"]]
+    source = load_checkpoint(checkpoint)
+    theirs = source.network.architecture
+    if theirs != model.architecture:
+        raise ValueError(f"--init {checkpoint}: architecture {theirs} differs from the recipe's {model.architecture}")
+    their_ids = [rec.obj_id for rec in source.objects]
     ours = [o.obj_id for o in objects]
-    if theirs != ours:
-        raise ValueError(f"--init {checkpoint}: its objects {theirs} differ from the dataset's {ours}")
-    model.load_state_dict(source.state_dict())
+    if their_ids != ours:
+        raise ValueError(f"--init {checkpoint}: its objects {their_ids} differ from the dataset's {ours}")
+    model.load_state_dict(source.network.state_dict())
 
 
-def first_camera(samples: BopDataset) -> dict[str, object]:
+def first_camera(samples: BopDataset) -> Camera:
     """The first image's camera and size, kept so ``segpose predict`` has a default camera."""
     sample = samples[0]
-    return {"K": np.asarray(sample.K, dtype=np.float64).tolist(), "width": sample.size[0], "height": sample.size[1]}
+    return Camera(sample.K, *sample.size)

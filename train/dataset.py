@@ -15,7 +15,7 @@ from e2e_segpose.data.sample import Sample
 from e2e_segpose.data.targets import make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.train.recipe import Recipe
+from e2e_segpose.recipe import Recipe
 
 __all__ = ["TrainingSet", "TrainingBatch", "collate"]
 

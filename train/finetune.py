@@ -28,18 +28,21 @@ import numpy as np
 import torch
 
 from e2e_segpose.data.bop_dataset import BopDataset
+from e2e_segpose.device import select_device
 from e2e_segpose.fusion.instances import detach_to_cpu, group_cells, instance_from_cells
 from e2e_segpose.fusion.ransac import ransac_epnp
 from e2e_segpose.fusion.selection import select_correspondences
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
+from e2e_segpose.model.checkpoint import Checkpoint, ObjectRecord
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.pipeline import match_objects, select_device
+from e2e_segpose.recipe import Recipe
 from e2e_segpose.train.baseline import epoch_loader, first_camera, paper_loss, training_run
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
 from e2e_segpose.train.loop import fit
-from e2e_segpose.train.recipe import Recipe, load_recipe
+from e2e_segpose.train.recipe import load_recipe
+from e2e_segpose.trained import match_objects
 from e2e_segpose.wpnp import refine_poses
 
 __all__ = ["E2EConfig", "PoseTerm", "load_e2e_recipe", "finetune"]
@@ -193,15 +196,16 @@ def finetune(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(recipe.seed)
-    network, meta = load_checkpoint(checkpoint)
-    arch = meta["architecture"]
-    if arch["backbone"] != recipe.model.backbone or arch["num_keypoints"] != recipe.model.num_keypoints:
-        raise ValueError(f"recipe [model] {asdict(recipe.model)} does not match the checkpoint's architecture {arch}")
-    class_weights = (meta.get("extra") or {}).get("class_weights")
+    base = load_checkpoint(checkpoint)
+    network = base.network
+    if network.backbone != recipe.model.backbone or network.num_keypoints != recipe.model.num_keypoints:
+        ours, theirs = asdict(recipe.model), network.architecture
+        raise ValueError(f"recipe [model] {ours} does not match the checkpoint's architecture {theirs}")
+    class_weights = base.class_weights
     if class_weights is None:
         raise ValueError(f"{checkpoint} stores no class weights: is it a baseline training checkpoint?")
     samples = BopDataset(data_root, recipe.data.split)
-    objects = match_objects(meta["objects"], samples.objects, recipe.data.symmetric_ids)
+    objects = match_objects(base.objects, samples.objects, recipe.data.symmetric_ids)
     dataset = TrainingSet(samples, objects, recipe)
     (out_dir / "recipe.json").write_text(json.dumps(dict(recipe.to_dict(), base_checkpoint=str(checkpoint)), indent=2))
 
@@ -209,7 +213,7 @@ def finetune(
     model: SegPoseNet = network.to(dev)
     weights = torch.tensor(class_weights, dtype=torch.float32, device=dev)
     criterion = paper_loss(recipe, weights)
-    pose_term = PoseTerm(objects, (recipe.data.input_width, recipe.data.input_height), config)
+    pose_term = PoseTerm(objects, recipe.data.input_size, config)
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
@@ -224,6 +228,13 @@ def finetune(
         )
         return {"loss": total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf, **pose}
 
-    extra = {"class_weights": list(class_weights), "camera": first_camera(samples), "base_checkpoint": str(checkpoint)}
-    run = training_run(model, recipe, objects, out_dir, extra, title=f"finetune {recipe.name}")
+    start = Checkpoint(
+        model,
+        recipe,
+        [ObjectRecord.of(o) for o in objects],
+        class_weights=list(class_weights),
+        camera=first_camera(samples),
+        base_checkpoint=str(checkpoint),
+    )
+    run = training_run(start, out_dir, title=f"finetune {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)

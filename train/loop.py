@@ -4,8 +4,8 @@ A training mode supplies the model, its optimiser and learning-rate schedule, a 
 ``step(batch) -> dict of scalar tensors`` (key ``"loss"`` is minimised; every key is logged
 as its mean over the epoch's batches, and those starting with ``loss`` are plotted). After each epoch the loop writes, in ``out_dir``:
 
-- ``checkpoint.pt``: weights, recipe and objects (``e2e_segpose.model.save_checkpoint``) plus
-  the optimiser state, epoch and history, written atomically;
+- ``checkpoint.pt``: the run's :class:`~e2e_segpose.model.checkpoint.Checkpoint` (weights, recipe,
+  objects, class weights, camera) with the optimiser state, epoch and history, written atomically;
 - ``history.csv``: one row per finished epoch;
 - ``loss.png``: the loss curves.
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,8 @@ import torch
 from tqdm import tqdm
 
 from e2e_segpose.model import load_checkpoint, save_checkpoint
+from e2e_segpose.model.checkpoint import Checkpoint
+from e2e_segpose.recipe import Recipe
 from e2e_segpose.train.history import plot_history, write_history_csv
 
 __all__ = ["TrainingRun", "fit", "export_weights", "install_pretrained", "CHECKPOINT_NAME"]
@@ -38,27 +40,23 @@ class TrainingRun:
     """Everything :func:`fit` needs besides the data.
 
     Attributes:
-        model: the network (already on ``device``).
-        optimizer: its optimiser.
+        checkpoint: what every epoch's checkpoint holds besides the training state: the network
+            being trained (``checkpoint.network``, already on the device), its recipe, objects,
+            class weights, camera and where its first weights came from.
+        optimizer: the network's optimiser.
         lr_at: learning rate of epoch ``e`` (0-based), set on every parameter group.
         epochs: total number of epochs.
         out_dir: where checkpoint, CSV and plot go.
-        recipe: recipe as a plain dict (saved in the checkpoint).
-        objects: ``[{"obj_id": int, "name": str}, ...]`` in network class order.
-        extra: additional plain data to keep in the checkpoint (e.g. class weights).
         grad_clip: max gradient norm (0 = no clipping).
         seed: base seed; epoch ``e`` runs under ``torch.manual_seed(seed + e)``.
         title: name shown on the progress bar and the plot.
     """
 
-    model: torch.nn.Module
+    checkpoint: Checkpoint
     optimizer: torch.optim.Optimizer
     lr_at: Callable[[int], float]
     epochs: int
     out_dir: Path
-    recipe: dict[str, Any]
-    objects: list[dict[str, Any]]
-    extra: dict[str, Any] = field(default_factory=dict)
     grad_clip: float = 0.0
     seed: int = 0
     title: str = "train"
@@ -68,22 +66,24 @@ class TrainingRun:
         return self.out_dir / CHECKPOINT_NAME
 
 
-def _restore(run: TrainingRun) -> tuple[int, list[dict[str, float]]]:
-    """Load the run's checkpoint into model and optimizer; return (next epoch, history).
+_CARRIED = ("class_weights", "camera", "init", "base_checkpoint")
+"""The :class:`Checkpoint` fields a resumed run takes from its checkpoint when it does not set them."""
 
-    Plain data the checkpoint keeps and this run does not set (e.g. the ``init`` a warm start
-    came from) is carried over into ``run.extra``.
+
+def _restore(run: TrainingRun) -> tuple[int, list[dict[str, float]]]:
+    """Load the run's checkpoint into network and optimizer; return (next epoch, history).
+
+    What the checkpoint keeps and this run does not set (e.g. the ``init`` a warm start came
+    from) is carried over into ``run.checkpoint``.
     """
-    model, meta = load_checkpoint(run.checkpoint_path)
-    state = meta.get("extra", {})
-    if "epoch" not in state or "optimizer" not in state:
+    stored = load_checkpoint(run.checkpoint_path)
+    if stored.epoch is None or stored.optimizer is None:
         raise ValueError(f"{run.checkpoint_path} is not a resumable training checkpoint (no optimiser state)")
-    for key, value in state.items():
-        if key not in ("epoch", "optimizer", "history"):
-            run.extra.setdefault(key, value)
-    run.model.load_state_dict(model.state_dict())
-    run.optimizer.load_state_dict(state["optimizer"])
-    return int(state["epoch"]) + 1, list(state["history"])
+    carried = {name: getattr(stored, name) for name in _CARRIED if getattr(run.checkpoint, name) is None}
+    run.checkpoint = replace(run.checkpoint, **carried)
+    run.checkpoint.network.load_state_dict(stored.network.state_dict())
+    run.optimizer.load_state_dict(stored.optimizer)
+    return stored.epoch + 1, list(stored.history)
 
 
 def fit(
@@ -93,7 +93,7 @@ def fit(
     *,
     resume: bool = False,
 ) -> list[dict[str, float]]:
-    """Train ``run.model`` for ``run.epochs`` epochs; returns the per-epoch history.
+    """Train ``run.checkpoint.network`` for ``run.epochs`` epochs; returns the per-epoch history.
 
     Args:
         run: model, optimiser, schedule and output settings.
@@ -110,12 +110,13 @@ def fit(
         start, history = _restore(run)
         write_history_csv(history, run.out_dir / "history.csv")  # the log matches the checkpoint
         plot_history(history, run.out_dir / "loss.png", title=run.title)
+    model = run.checkpoint.network
     for epoch in range(start, run.epochs):
         torch.manual_seed(run.seed + epoch)
         lr = run.lr_at(epoch)
         for group in run.optimizer.param_groups:
             group["lr"] = lr
-        run.model.train()
+        model.train()
         sums: dict[str, float] = {}
         batches = 0
         tic = time.perf_counter()
@@ -129,7 +130,7 @@ def fit(
             run.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if run.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(run.model.parameters(), run.grad_clip)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), run.grad_clip)
             run.optimizer.step()
             for key, value in losses.items():
                 sums[key] = sums.get(key, 0.0) + float(value.detach())
@@ -140,8 +141,8 @@ def fit(
         row = {"epoch": epoch + 1, "lr": lr, "seconds": round(time.perf_counter() - tic, 3)}
         row.update({key: value / batches for key, value in sums.items()})
         history.append(row)
-        extra = dict(run.extra, epoch=epoch, optimizer=run.optimizer.state_dict(), history=history)
-        save_checkpoint(run.checkpoint_path, run.model, recipe=run.recipe, objects=run.objects, extra=extra)
+        state = replace(run.checkpoint, epoch=epoch, optimizer=run.optimizer.state_dict(), history=history)
+        save_checkpoint(run.checkpoint_path, state)
         write_history_csv(history, run.out_dir / "history.csv")
         plot_history(history, run.out_dir / "loss.png", title=run.title)
         tqdm.write(f"{run.title} epoch {epoch + 1}/{run.epochs}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k.startswith("loss")))
@@ -155,12 +156,10 @@ def export_weights(checkpoint: str | Path, destination: str | Path) -> Path:
     The result still holds the weights, recipe, objects, class weights, camera and history, so it
     evaluates, predicts and fine-tunes like the original, but cannot ``--resume`` its training.
     """
-    model, meta = load_checkpoint(checkpoint)
-    extra = {k: v for k, v in (meta.get("extra") or {}).items() if k != "optimizer"}
-    return save_checkpoint(destination, model, recipe=meta["recipe"], objects=meta["objects"], extra=extra)
+    return save_checkpoint(destination, replace(load_checkpoint(checkpoint), optimizer=None))
 
 
-def install_pretrained(checkpoint: str | Path, out_dir: Path, recipe: dict[str, Any]) -> Path:
+def install_pretrained(checkpoint: str | Path, out_dir: Path, recipe: Recipe) -> Path:
     """Put a shipped checkpoint in ``out_dir`` as if training had written it there.
 
     Writes ``checkpoint.pt``, ``history.csv`` and ``loss.png`` (from the history it stores).
@@ -168,15 +167,13 @@ def install_pretrained(checkpoint: str | Path, out_dir: Path, recipe: dict[str, 
     Raises:
         ValueError: it was trained with another recipe (name, model or data settings differ).
     """
-    model, meta = load_checkpoint(checkpoint)
-    stored = meta.get("recipe") or {}
+    stored = load_checkpoint(checkpoint)
     for key in ("name", "model", "data"):
-        if stored.get(key) != recipe.get(key):
-            raise ValueError(f"{checkpoint} was trained with recipe {key} {stored.get(key)!r}, not {recipe.get(key)!r}")
+        theirs, ours = getattr(stored.recipe, key), getattr(recipe, key)
+        if theirs != ours:
+            raise ValueError(f"{checkpoint} was trained with recipe {key} {theirs!r}, not {ours!r}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    extra = meta.get("extra") or {}
-    save_checkpoint(out_dir / CHECKPOINT_NAME, model, recipe=stored, objects=meta["objects"], extra=extra)
-    history = list(extra.get("history", []))
-    write_history_csv(history, out_dir / "history.csv")
-    plot_history(history, out_dir / "loss.png", title=f"train {stored.get('name', '')} (pretrained)")
+    save_checkpoint(out_dir / CHECKPOINT_NAME, stored)
+    write_history_csv(stored.history, out_dir / "history.csv")
+    plot_history(stored.history, out_dir / "loss.png", title=f"train {stored.recipe.name} (pretrained)")
     return out_dir / CHECKPOINT_NAME

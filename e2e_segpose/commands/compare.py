@@ -39,12 +39,13 @@ def run(args: argparse.Namespace) -> int:
 
     from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.checks import SizeCheckedSamples
+    from e2e_segpose.device import select_device
     from e2e_segpose.evaluate import evaluate, write_report
     from e2e_segpose.fusion.types import FusionConfig
-    from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
     from e2e_segpose.train.loop import CHECKPOINT_NAME
     from e2e_segpose.train.recipe import recipe_path
+    from e2e_segpose.trained import load_trained
 
     out = Path(args.out)
     recipe, config = load_e2e_recipe(args.recipe)
@@ -67,13 +68,13 @@ def run(args: argparse.Namespace) -> int:
         trained = load_trained(checkpoint, dataset.objects, device=str(device))
         [evaluation] = evaluate(
             trained.network,
-            SizeCheckedSamples(dataset, trained.image_size),
+            SizeCheckedSamples(dataset, trained.recipe.data.image_size),
             trained.objects,
-            input_size=trained.input_size,
+            input_size=trained.recipe.data.input_size,
             strategies=strategies,
             device=device,
             configs=[FusionConfig(conf_threshold=args.conf_threshold)],
-            canonical_symmetric=trained.canonical_symmetric,
+            canonical_symmetric=trained.recipe.data.canonical_symmetric,
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]

@@ -58,13 +58,14 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.commands._shared import with_epochs
     from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.synth import generate_split
+    from e2e_segpose.device import select_device
     from e2e_segpose.evaluate import evaluate, write_report
     from e2e_segpose.fusion.types import FusionConfig
-    from e2e_segpose.pipeline import load_trained, select_device
     from e2e_segpose.predict import Predictor
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.loop import CHECKPOINT_NAME, install_pretrained
     from e2e_segpose.train.recipe import load_recipe
+    from e2e_segpose.trained import load_trained
 
     out = Path(args.out)
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     data = out / "data"
     checkpoint = out / "train" / CHECKPOINT_NAME
     if args.pretrained is not None and not checkpoint.exists():  # a bad file is found before the synthesis
-        install_pretrained(args.pretrained, out / "train", recipe.to_dict())
+        install_pretrained(args.pretrained, out / "train", recipe)
     print(f"[1/3] synthetic data in {data}")
     if args.pretrained is None:
         generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
@@ -94,11 +95,11 @@ def run(args: argparse.Namespace) -> int:
         trained.network,
         test,
         trained.objects,
-        input_size=trained.input_size,
+        input_size=trained.recipe.data.input_size,
         strategies=strategies,
         device=device,
         configs=[FusionConfig(), FusionConfig(conf_threshold=args.relaxed_conf)],
-        canonical_symmetric=trained.canonical_symmetric,
+        canonical_symmetric=trained.recipe.data.canonical_symmetric,
     )
     summary = write_report(authors, report)
     write_report(relaxed, report / "relaxed")

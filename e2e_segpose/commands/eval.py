@@ -29,25 +29,26 @@ def run(args: argparse.Namespace) -> int:
 
     from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.checks import SizeCheckedSamples
+    from e2e_segpose.device import select_device
     from e2e_segpose.evaluate import evaluate, write_report
     from e2e_segpose.fusion.types import FusionConfig
-    from e2e_segpose.pipeline import load_trained, select_device
+    from e2e_segpose.trained import load_trained
 
     device = select_device(args.device)
     dataset = BopDataset(args.data, args.split)
     trained = load_trained(args.checkpoint, dataset.objects, device=str(device))
-    samples = SizeCheckedSamples(dataset, trained.image_size, args.max_images)
+    samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size, args.max_images)
     [evaluation] = evaluate(
         trained.network,
         samples,
         trained.objects,
-        input_size=trained.input_size,
+        input_size=trained.recipe.data.input_size,
         strategies=[s.strip() for s in args.strategies.split(",") if s.strip()],
         device=device,
         seed=args.seed,
         single_instance=args.single_instance,
         configs=[FusionConfig(conf_threshold=args.conf_threshold)],
-        canonical_symmetric=trained.canonical_symmetric,
+        canonical_symmetric=trained.recipe.data.canonical_symmetric,
     )
     summary = write_report(evaluation, args.out)
     print((Path(args.out) / "summary.md").read_text())

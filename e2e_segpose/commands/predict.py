@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from e2e_segpose.data.image_io import read_image
-    from e2e_segpose.pipeline import select_device
+    from e2e_segpose.device import select_device
     from e2e_segpose.predict import Predictor, write_predictions
 
     out = Path(args.out)

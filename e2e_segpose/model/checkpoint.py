@@ -1,16 +1,21 @@
-"""This project's checkpoints: weights, architecture, training recipe and object list.
+"""This project's checkpoints, typed: weights, architecture, recipe, objects and training record.
 
-A checkpoint is a plain dict saved with ``torch.save`` and readable with
+On disk a checkpoint is a plain dict saved with ``torch.save`` and readable with
 ``torch.load(weights_only=True)``::
 
     {"format": "e2e-segpose-checkpoint", "format_version": 1,
      "architecture": {"num_objects": K, "num_keypoints": N, "backbone": "darknet53" | "tiny"},
-     "state_dict": {name: tensor}, "recipe": {...}, "objects": [{"obj_id": int, "name": str}, ...],
-     "extra": {...}}
+     "state_dict": {name: tensor}, "recipe": Recipe.to_dict(),
+     "objects": [{"obj_id": int, "name": str, "symmetric": bool, "diameter": float, "keypoints": N x 3}, ...],
+     "extra": {"class_weights": [K + 1 floats], "camera": {"K": 3 x 3, "width": int, "height": int},
+               "history": [{column: number}, ...], "epoch": int, "optimizer": {...},
+               "init": str, "base_checkpoint": str}}
 
-``recipe``, ``objects`` and ``extra`` may hold only tensors, str, int, float, bool, None,
-lists, tuples and dicts with str or int keys (saved as plain dicts); an optimiser's
-``state_dict()`` qualifies.
+Every entry of ``extra`` is optional. :func:`load_checkpoint` reads a file into a
+:class:`Checkpoint` and :func:`save_checkpoint` writes one; a recipe key absent from an older
+file takes its default (:meth:`e2e_segpose.recipe.Recipe.from_dict`). The history and the
+optimiser state may hold only tensors, str, int, float, bool, None, lists, tuples and dicts
+with str or int keys (an optimiser's ``state_dict()`` qualifies).
 """
 
 from __future__ import annotations
@@ -18,16 +23,23 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from e2e_segpose.model.network import SegPoseNet
+from e2e_segpose.objects import ObjectModel
+from e2e_segpose.recipe import Recipe
 
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
+    "Camera",
+    "Checkpoint",
+    "ObjectRecord",
     "save_checkpoint",
     "load_checkpoint",
     "check_state_dict",
@@ -39,6 +51,135 @@ CHECKPOINT_FORMAT = "e2e-segpose-checkpoint"
 CHECKPOINT_VERSION = 1
 
 _PLAIN_SCALARS = (str, int, float, bool, type(None))
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectRecord:
+    """What a checkpoint keeps of one of its objects: enough to predict poses without the mesh.
+
+    Attributes:
+        obj_id: BOP ``obj_id``.
+        name: human-readable name.
+        symmetric: whether the metrics treat the object as symmetric (ADD-S).
+        diameter: metres.
+        keypoints: ``(N, 3)`` float64 3D keypoints, metres.
+    """
+
+    obj_id: int
+    name: str
+    symmetric: bool
+    diameter: float
+    keypoints: np.ndarray = field(repr=False)
+
+    def __post_init__(self) -> None:
+        if type(self.obj_id) is not int or not isinstance(self.name, str):
+            raise ValueError(f"an object needs an int obj_id and a str name, got {self.obj_id!r} and {self.name!r}")
+        keypoints = np.asarray(self.keypoints, dtype=np.float64)
+        if keypoints.ndim != 2 or keypoints.shape[1] != 3 or len(keypoints) == 0:
+            raise ValueError(f"object {self.obj_id}: keypoints must have shape (N, 3), got {keypoints.shape}")
+        object.__setattr__(self, "keypoints", keypoints)
+
+    @classmethod
+    def of(cls, obj: ObjectModel) -> "ObjectRecord":
+        """The record of ``obj`` (its symmetry flag as the dataset or recipe set it)."""
+        return cls(obj.obj_id, obj.name, obj.symmetric, obj.diameter, obj.keypoints)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain form a checkpoint file holds (``keypoints`` as an N x 3 list)."""
+        return {
+            "obj_id": self.obj_id,
+            "name": self.name,
+            "symmetric": self.symmetric,
+            "diameter": self.diameter,
+            "keypoints": self.keypoints.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, raw: Any) -> "ObjectRecord":
+        """Read :meth:`to_dict`'s form; ``ValueError`` naming a missing or unknown key."""
+        return cls(**_fields_of(raw, cls, "an object"))
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """The camera of a checkpoint's training images (``segpose predict``'s default).
+
+    Attributes:
+        K: ``(3, 3)`` float64 intrinsics of ``width x height`` images.
+        width: image width, pixels.
+        height: image height, pixels.
+    """
+
+    K: np.ndarray
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"camera K must have shape (3, 3), got {K.shape}")
+        if not all(type(v) is int and v > 0 for v in (self.width, self.height)):
+            raise ValueError(f"camera width and height must be positive ints, got {self.width!r} and {self.height!r}")
+        object.__setattr__(self, "K", K)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """Image ``(W, H)``, pixels."""
+        return self.width, self.height
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain form a checkpoint file holds (``K`` as a 3 x 3 list)."""
+        return {"K": self.K.tolist(), "width": self.width, "height": self.height}
+
+    @classmethod
+    def from_dict(cls, raw: Any) -> "Camera":
+        """Read :meth:`to_dict`'s form; ``ValueError`` naming a missing or unknown key."""
+        return cls(**_fields_of(raw, cls, "a camera"))
+
+
+@dataclass
+class Checkpoint:
+    """A network with what it was trained with and on.
+
+    Attributes:
+        network: the ``SegPoseNet`` (in eval mode when read by :func:`load_checkpoint`).
+        recipe: its training recipe.
+        objects: one record per class ``1..K`` of the network, in class order.
+        class_weights: the ``K + 1`` median-frequency weights of the segmentation loss
+            (background first), if stored (training writes them; fine-tuning needs them).
+        camera: the training images' camera, if stored.
+        history: one dict per finished epoch (``epoch``, ``lr``, ``seconds`` and the mean of
+            each logged loss, ``e2e_segpose.train.loop``).
+        epoch: the last finished epoch (0-based), if a training run wrote the checkpoint.
+        optimizer: the optimiser's ``state_dict()``, if kept (what ``--resume`` needs; an
+            exported checkpoint has none).
+        init: the checkpoint a warm start began from (``segpose train --init``), if any.
+        base_checkpoint: the baseline checkpoint a fine-tuning run began from, if any.
+    """
+
+    network: SegPoseNet
+    recipe: Recipe
+    objects: list[ObjectRecord]
+    class_weights: list[float] | None = None
+    camera: Camera | None = None
+    history: list[dict[str, float]] = field(default_factory=list)
+    epoch: int | None = None
+    optimizer: dict[str, Any] | None = None
+    init: str | None = None
+    base_checkpoint: str | None = None
+
+
+_EXTRA_KEYS = ("class_weights", "camera", "history", "epoch", "optimizer", "init", "base_checkpoint")
+"""The :class:`Checkpoint` fields a file keeps in its ``extra`` entry."""
+
+
+def _fields_of(raw: Any, cls: type, what: str) -> dict[str, Any]:
+    """``raw`` as keyword arguments of the dataclass ``cls``: a dict with exactly its fields as keys."""
+    names = [f.name for f in fields(cls)]
+    if not isinstance(raw, Mapping) or set(raw) != set(names):
+        got = list(raw) if isinstance(raw, Mapping) else type(raw).__name__
+        raise ValueError(f"{what} must be a dict with the keys {names}, got {got}")
+    return dict(raw)
 
 
 def check_state_dict(state: Mapping[str, Any], expected: Mapping[str, torch.Size], source: str) -> None:
@@ -107,31 +248,29 @@ def _to_plain(value: Any, where: str) -> Any:
 
 
 def _plain_objects(objects: Any, num_objects: int) -> list[dict[str, Any]]:
-    """``objects`` as plain dicts; they must be ``num_objects`` with distinct int ``obj_id`` and str ``name``."""
+    """``objects`` as plain dicts; they must be ``num_objects`` records with distinct ``obj_id``."""
     if not isinstance(objects, (list, tuple)) or len(objects) != num_objects:
         size = len(objects) if isinstance(objects, (list, tuple)) else type(objects).__name__
-        raise ValueError(f"objects must be a list of {num_objects} dicts (one per class of the model), got {size}")
+        raise ValueError(f"objects must be a list of {num_objects} records (one per class of the model), got {size}")
     for i, obj in enumerate(objects):
-        if not isinstance(obj, Mapping):
-            raise ValueError(f"objects[{i}] must be a dict with 'obj_id' and 'name', got {type(obj).__name__}")
-        obj_id, name = obj.get("obj_id"), obj.get("name")
-        if type(obj_id) is not int or not isinstance(name, str):
-            raise ValueError(f"objects[{i}] needs an int 'obj_id' and a str 'name', got {dict(obj)!r}")
-    ids = [obj["obj_id"] for obj in objects]
+        if not isinstance(obj, ObjectRecord):
+            raise ValueError(f"objects[{i}] must be an ObjectRecord, got {type(obj).__name__}")
+    ids = [obj.obj_id for obj in objects]
     if len(set(ids)) != len(ids):
         raise ValueError(f"objects: obj_id values must be distinct, got {ids}")
-    return _to_plain(list(objects), "objects")
+    return _to_plain([obj.to_dict() for obj in objects], "objects")
 
 
-def save_checkpoint(
-    path: str | os.PathLike,
-    model: SegPoseNet,
-    *,
-    recipe: dict,
-    objects: list[dict],
-    extra: dict | None = None,
-) -> Path:
-    """Write ``model`` with its recipe and object list to ``path`` atomically.
+def _plain_extra(checkpoint: Checkpoint) -> dict[str, Any]:
+    """The ``extra`` entry of ``checkpoint``'s file: the fields of :data:`_EXTRA_KEYS` that are set."""
+    extra = {key: getattr(checkpoint, key) for key in _EXTRA_KEYS}
+    if checkpoint.camera is not None:
+        extra["camera"] = checkpoint.camera.to_dict()
+    return _to_plain({key: value for key, value in extra.items() if value is not None}, "extra")
+
+
+def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint) -> Path:
+    """Write ``checkpoint`` to ``path`` atomically.
 
     The file is written to a temporary file in the same folder and moved into place with
     ``os.replace``, so a reader never sees a partial checkpoint. Missing parent folders are
@@ -139,29 +278,30 @@ def save_checkpoint(
 
     Args:
         path: destination file.
-        model: the network to save.
-        recipe: training settings (plain types only).
-        objects: one ``{"obj_id": int, "name": str}`` per class ``1..K`` of the model, in order.
-        extra: anything else to keep (epoch, metrics, ...), plain types only.
+        checkpoint: the network with its recipe, objects and training record.
 
     Returns:
         ``path`` as a ``Path``.
+
+    Raises:
+        ValueError: ``checkpoint`` holds something else than its fields' types, objects that
+            are not one record per class, or data ``weights_only`` could not load (naming it).
     """
-    if not isinstance(model, SegPoseNet):
-        raise ValueError(f"model must be a SegPoseNet, got {type(model).__name__}")
-    if not isinstance(recipe, Mapping):
-        raise ValueError(f"recipe must be a dict, got {type(recipe).__name__}")
-    extra = {} if extra is None else extra
-    if not isinstance(extra, Mapping):
-        raise ValueError(f"extra must be a dict or None, got {type(extra).__name__}")
+    if not isinstance(checkpoint, Checkpoint):
+        raise ValueError(f"checkpoint must be a Checkpoint, got {type(checkpoint).__name__}")
+    network = checkpoint.network
+    if not isinstance(network, SegPoseNet):
+        raise ValueError(f"checkpoint.network must be a SegPoseNet, got {type(network).__name__}")
+    if not isinstance(checkpoint.recipe, Recipe):
+        raise ValueError(f"checkpoint.recipe must be a Recipe, got {type(checkpoint.recipe).__name__}")
     payload = {
         "format": CHECKPOINT_FORMAT,
         "format_version": CHECKPOINT_VERSION,
-        "architecture": model.architecture,
-        "state_dict": {key: value.detach().cpu() for key, value in model.state_dict().items()},
-        "recipe": _to_plain(recipe, "recipe"),
-        "objects": _plain_objects(objects, model.num_objects),
-        "extra": _to_plain(extra, "extra"),
+        "architecture": network.architecture,
+        "state_dict": {key: value.detach().cpu() for key, value in network.state_dict().items()},
+        "recipe": _to_plain(checkpoint.recipe.to_dict(), "recipe"),
+        "objects": _plain_objects(checkpoint.objects, network.num_objects),
+        "extra": _plain_extra(checkpoint),
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -187,22 +327,65 @@ def _architecture_of(payload: Mapping[str, Any], source: str) -> dict[str, Any]:
     return {field: arch[field] for field in fields}
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> tuple[SegPoseNet, dict[str, Any]]:
+def _recipe_of(payload: Mapping[str, Any], source: str) -> Recipe:
+    """The ``recipe`` entry of a checkpoint as a :class:`Recipe` (absent keys take their defaults)."""
+    raw = payload.get("recipe")
+    if not isinstance(raw, Mapping):
+        raise ValueError(f"{source}: 'recipe' must be a dict, got {type(raw).__name__}")
+    try:
+        return Recipe.from_dict(dict(raw), name=str(raw.get("name", "recipe")))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: bad recipe: {exc}") from exc
+
+
+def _objects_of(payload: Mapping[str, Any], num_objects: int, source: str) -> list[ObjectRecord]:
+    """The ``objects`` entry of a checkpoint: one :class:`ObjectRecord` per class of the network."""
+    raw = payload.get("objects")
+    if not isinstance(raw, (list, tuple)) or len(raw) != num_objects:
+        size = len(raw) if isinstance(raw, (list, tuple)) else type(raw).__name__
+        raise ValueError(f"{source}: 'objects' must list {num_objects} objects (one per class), got {size}")
+    records = []
+    for i, rec in enumerate(raw):
+        try:
+            records.append(ObjectRecord.from_dict(rec))
+        except ValueError as exc:
+            raise ValueError(f"{source}: objects[{i}]: {exc}") from exc
+    return records
+
+
+def _extra_of(payload: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """The ``extra`` entry of a checkpoint as :class:`Checkpoint` keyword arguments."""
+    extra = payload.get("extra")
+    if not isinstance(extra, Mapping):
+        raise ValueError(f"{source}: 'extra' must be a dict, got {type(extra).__name__}")
+    unknown = [key for key in extra if key not in _EXTRA_KEYS]
+    if unknown:
+        raise ValueError(f"{source}: unknown 'extra' entries {unknown} (a checkpoint keeps {list(_EXTRA_KEYS)})")
+    values = dict(extra)
+    if "camera" in values:
+        try:
+            values["camera"] = Camera.from_dict(values["camera"])
+        except ValueError as exc:
+            raise ValueError(f"{source}: camera: {exc}") from exc
+    return values
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> Checkpoint:
     """Read a checkpoint written by :func:`save_checkpoint`.
 
     Args:
         path: the checkpoint file.
-        map_location: where the tensors go (``torch.load``'s argument); the model is moved
+        map_location: where the tensors go (``torch.load``'s argument); the network is moved
             there when it is a device name or ``torch.device``.
 
     Returns:
-        The network, in eval mode, and ``meta``: ``{"format_version", "architecture",
-        "recipe", "objects", "extra"}``.
+        The :class:`Checkpoint`, its network in eval mode.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: the file is not one of this project's checkpoints, or its state dict does
-            not fit its architecture (the message names the first mismatching key).
+        ValueError: the file is not one of this project's checkpoints, its state dict does not
+            fit its architecture (the message names the first mismatching key), or its recipe,
+            objects or ``extra`` entry cannot be read (naming the entry).
     """
     source = str(path)
     payload = read_weights_only(path, map_location)
@@ -218,16 +401,19 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> tuple
         )
     arch = _architecture_of(payload, source)
     try:
-        model = SegPoseNet(**arch)
+        network = SegPoseNet(**arch)
     except ValueError as exc:
         raise ValueError(f"{source}: bad architecture: {exc}") from exc
     state = payload.get("state_dict")
     if not isinstance(state, Mapping):
         raise ValueError(f"{source}: 'state_dict' must be a dict of tensors, got {type(state).__name__}")
-    check_state_dict(state, expected_shapes(model), source)
-    model.load_state_dict(state)
+    check_state_dict(state, expected_shapes(network), source)
+    network.load_state_dict(state)
     if isinstance(map_location, (str, torch.device)):
-        model.to(map_location)
-    meta = {key: payload.get(key) for key in ("format_version", "recipe", "objects", "extra")}
-    meta["architecture"] = arch
-    return model.eval(), meta
+        network.to(map_location)
+    return Checkpoint(
+        network=network.eval(),
+        recipe=_recipe_of(payload, source),
+        objects=_objects_of(payload, network.num_objects, source),
+        **_extra_of(payload, source),
+    )

@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 
 from e2e_segpose.model import SegPoseNet, load_authors_checkpoint, save_checkpoint
+from e2e_segpose.model.checkpoint import Checkpoint, ObjectRecord
+from e2e_segpose.recipe import Recipe
 
 DATASETS = {"linemod": ("keys_linemod.json", "arch-LINEMOD.cfg", 8), "ycb": ("keys_ycb.json", "arch-YCB.cfg", 21)}
 BUFFERS = ("running_mean", "running_var", "num_batches_tracked")
@@ -240,7 +242,8 @@ def test_other_architectures_and_inputs_are_refused(tmp_path: Path):
     tiny = SegPoseNet(8, backbone="tiny")
     with pytest.raises(ValueError, match=r"missing key 'models\.0\.conv1\.weight'"):
         load_authors_checkpoint(tiny.state_dict(), 8)
-    ours = save_checkpoint(tmp_path / "ours.pt", tiny, recipe={}, objects=[{"obj_id": i, "name": f"o{i}"} for i in range(8)])
+    records = [ObjectRecord(i, f"o{i}", False, 1.0, [[0.0, 0.0, 0.0]]) for i in range(8)]
+    ours = save_checkpoint(tmp_path / "ours.pt", Checkpoint(tiny, Recipe(), records))
     with pytest.raises(ValueError, match="use load_checkpoint"):
         load_authors_checkpoint(ours, 8)
     with pytest.raises(FileNotFoundError, match="missing.pth"):

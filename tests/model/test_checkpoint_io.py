@@ -1,9 +1,10 @@
-"""This project's checkpoints: round trip, weights-only format, atomic writes, refusals."""
+"""This project's checkpoints: typed round trip, weights-only format, old files, atomic writes, refusals."""
 
 from __future__ import annotations
 
 import pickle
 from collections import OrderedDict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +12,24 @@ import pytest
 import torch
 
 from e2e_segpose.model import SegPoseNet, load_checkpoint, save_checkpoint
+from e2e_segpose.model.checkpoint import Camera, Checkpoint, ObjectRecord
+from e2e_segpose.recipe import DataConfig, Recipe
 
-OBJECTS = [{"obj_id": 1, "name": "ape"}, {"obj_id": 5, "name": "can"}, {"obj_id": 8, "name": "driller"}]
-RECIPE = {"lr": 1e-3, "epochs": 300, "milestones": [0.5, 0.75, 0.9], "augment": {"noise": True, "erase": 0.5}}
+PRETRAINED = Path(__file__).resolve().parents[2] / "train" / "pretrained" / "demo.pt"
+KEYPOINTS = np.arange(12, dtype=np.float64).reshape(4, 3) / 100
+OBJECTS = [
+    ObjectRecord(1, "ape", False, 0.1, KEYPOINTS),
+    ObjectRecord(5, "can", True, 0.2, KEYPOINTS * 2),
+    ObjectRecord(8, "driller", False, 0.3, KEYPOINTS * 3),
+]
+RECIPE = Recipe.from_dict(
+    {
+        "model": {"backbone": "tiny", "num_keypoints": 4},
+        "data": {"symmetric_ids": [5]},
+        "augment": {"noise": {"p": 0.5}},
+    }
+)
+CAMERA = Camera(np.array([[300.0, 0.0, 63.5], [0.0, 301.0, 47.5], [0.0, 0.0, 1.0]]), 128, 96)
 
 
 @pytest.fixture(scope="module")
@@ -28,26 +44,40 @@ def model() -> SegPoseNet:
 
 
 @pytest.fixture
-def saved(model, tmp_path) -> Path:
-    return save_checkpoint(tmp_path / "run" / "model.pt", model, recipe=RECIPE, objects=OBJECTS, extra={"epoch": 7})
+def checkpoint(model) -> Checkpoint:
+    return Checkpoint(
+        model,
+        RECIPE,
+        OBJECTS,
+        class_weights=[0.1, 1.0, 2.0, 3.0],
+        camera=CAMERA,
+        history=[{"epoch": 1, "lr": 1e-3, "loss": 2.5}],
+        epoch=7,
+        init="first.pt",
+    )
 
 
-def test_round_trip_restores_weights_outputs_and_meta(model, saved):
-    loaded, meta = load_checkpoint(saved)
-    assert not loaded.training
-    assert (loaded.num_objects, loaded.num_keypoints, loaded.backbone) == (3, 4, "tiny")
+@pytest.fixture
+def saved(checkpoint, tmp_path) -> Path:
+    return save_checkpoint(tmp_path / "run" / "model.pt", checkpoint)
+
+
+def test_round_trip_restores_weights_outputs_and_every_field(model, saved):
+    loaded = load_checkpoint(saved)
+    network = loaded.network
+    assert not network.training
+    assert (network.num_objects, network.num_keypoints, network.backbone) == (3, 4, "tiny")
     for key, value in model.state_dict().items():
-        assert torch.equal(loaded.state_dict()[key], value), key
+        assert torch.equal(network.state_dict()[key], value), key
     images = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
-        torch.testing.assert_close(loaded(images).kp_offsets, model(images).kp_offsets, rtol=0, atol=0)
-    assert meta == {
-        "format_version": 1,
-        "architecture": {"num_objects": 3, "num_keypoints": 4, "backbone": "tiny"},
-        "recipe": RECIPE,
-        "objects": OBJECTS,
-        "extra": {"epoch": 7},
-    }
+        torch.testing.assert_close(network(images).kp_offsets, model(images).kp_offsets, rtol=0, atol=0)
+    assert loaded.recipe == RECIPE and loaded.recipe.data.symmetric_ids == (5,)
+    assert [o.to_dict() for o in loaded.objects] == [o.to_dict() for o in OBJECTS]
+    assert loaded.objects[1].keypoints.dtype == np.float64 and loaded.objects[1].symmetric
+    assert np.array_equal(loaded.camera.K, CAMERA.K) and loaded.camera.size == (128, 96)
+    assert loaded.class_weights == [0.1, 1.0, 2.0, 3.0] and loaded.history == [{"epoch": 1, "lr": 1e-3, "loss": 2.5}]
+    assert (loaded.epoch, loaded.optimizer, loaded.init, loaded.base_checkpoint) == (7, None, "first.pt", None)
 
 
 def _plain_types(value) -> set[type]:
@@ -65,42 +95,28 @@ def test_file_is_a_plain_weights_only_dict(saved):
     assert set(payload) == {"format", "format_version", "architecture", "state_dict", "recipe", "objects", "extra"}
     assert _plain_types(payload) <= {dict, list, tuple, str, int, float, bool, type(None), torch.Tensor}
     assert len(payload["state_dict"]) == len(SegPoseNet(3, 4, "tiny").state_dict())
+    assert payload["recipe"] == RECIPE.to_dict()
+    ape = {"obj_id": 1, "name": "ape", "symmetric": False, "diameter": 0.1, "keypoints": KEYPOINTS.tolist()}
+    assert payload["objects"][0] == ape
+    assert set(payload["extra"]) == {"class_weights", "camera", "history", "epoch", "init"}  # None fields left out
+    assert payload["extra"]["camera"] == {"K": CAMERA.K.tolist(), "width": 128, "height": 96}
 
 
-def test_mappings_become_dicts_and_optimiser_state_round_trips(tmp_path):
-    model = SegPoseNet(3, num_keypoints=4, backbone="tiny")
+def test_mappings_become_dicts_and_optimiser_state_round_trips(model, tmp_path):
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     model.reg_stream.out.conv.bias.grad = torch.ones(12)
     optimizer.step()
-    recipe = OrderedDict(size=(256, 256), weights=torch.nn.Parameter(torch.ones(2)))
-    path = save_checkpoint(tmp_path / "m.pt", model, recipe=recipe, objects=OBJECTS, extra={"optimizer": optimizer.state_dict()})
+    history = [OrderedDict(epoch=1, loss=torch.nn.Parameter(torch.ones(2)))]
+    checkpoint = Checkpoint(model, RECIPE, OBJECTS, history=history, optimizer=optimizer.state_dict())
+    path = save_checkpoint(tmp_path / "m.pt", checkpoint)
     payload = torch.load(path, weights_only=True)
-    assert type(payload["recipe"]) is dict and payload["recipe"]["size"] == (256, 256)
-    assert type(payload["recipe"]["weights"]) is torch.Tensor and payload["recipe"]["weights"].tolist() == [1.0, 1.0]
+    row = payload["extra"]["history"][0]
+    assert type(row) is dict and type(row["loss"]) is torch.Tensor and row["loss"].tolist() == [1.0, 1.0]
     restored = torch.optim.Adam(model.parameters(), lr=1e-3)
-    restored.load_state_dict(load_checkpoint(path)[1]["extra"]["optimizer"])
+    restored.load_state_dict(load_checkpoint(path).optimizer)
     index = [p is model.reg_stream.out.conv.bias for p in model.parameters()].index(True)
-    torch.testing.assert_close(restored.state_dict()["state"][index]["exp_avg"], optimizer.state_dict()["state"][index]["exp_avg"])
-
-
-def test_write_is_atomic(model, saved, monkeypatch):
-    before = saved.read_bytes()
-
-    def failing_save(obj, handle):
-        handle.write(b"partial")
-        raise OSError("disk full")
-
-    monkeypatch.setattr(torch, "save", failing_save)
-    with pytest.raises(OSError, match="disk full"):
-        save_checkpoint(saved, model, recipe=RECIPE, objects=OBJECTS)
-    assert saved.read_bytes() == before
-    assert sorted(p.name for p in saved.parent.iterdir()) == ["model.pt"]
-
-
-def test_overwrite_replaces_the_file(model, saved):
-    save_checkpoint(saved, model, recipe={"lr": 0.5}, objects=OBJECTS)
-    assert load_checkpoint(saved)[1]["recipe"] == {"lr": 0.5}
-    assert sorted(p.name for p in saved.parent.iterdir()) == ["model.pt"]
+    expected = optimizer.state_dict()["state"][index]["exp_avg"]
+    torch.testing.assert_close(restored.state_dict()["state"][index]["exp_avg"], expected)
 
 
 def _rewrite(path: Path, edit) -> Path:
@@ -110,18 +126,77 @@ def _rewrite(path: Path, edit) -> Path:
     return path
 
 
+def test_recipe_keys_absent_from_an_old_checkpoint_take_their_defaults(saved):
+    def drop_newer_keys(payload):
+        for table, key in (("data", "canonical_symmetric"), ("optim", "precision"), ("optim", "channels_last")):
+            del payload["recipe"][table][key]
+        del payload["recipe"]["loss"]
+        del payload["extra"]["camera"]
+
+    loaded = load_checkpoint(_rewrite(saved, drop_newer_keys))
+    assert loaded.recipe == RECIPE and not loaded.recipe.data.canonical_symmetric
+    assert loaded.recipe.optim.precision == "fp32" and loaded.camera is None
+
+
+@pytest.mark.skipif(not PRETRAINED.is_file(), reason="no shipped checkpoint train/pretrained/demo.pt")
+def test_the_shipped_checkpoint_loads():
+    shipped = load_checkpoint(PRETRAINED)
+    assert shipped.recipe.name == "demo" and shipped.network.backbone == shipped.recipe.model.backbone
+    assert len(shipped.objects) == shipped.network.num_objects == len(shipped.class_weights) - 1
+    assert shipped.camera.size == shipped.recipe.data.image_size and len(shipped.history) == shipped.epoch + 1
+
+
+def test_write_is_atomic(checkpoint, saved, monkeypatch):
+    before = saved.read_bytes()
+
+    def failing_save(obj, handle):
+        handle.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(saved, checkpoint)
+    assert saved.read_bytes() == before
+    assert sorted(p.name for p in saved.parent.iterdir()) == ["model.pt"]
+
+
+def test_overwrite_replaces_the_file(checkpoint, saved):
+    recipe = replace(RECIPE, data=DataConfig(input_width=64))
+    save_checkpoint(saved, replace(checkpoint, recipe=recipe))
+    assert load_checkpoint(saved).recipe.data.input_size == (64, 608)
+    assert sorted(p.name for p in saved.parent.iterdir()) == ["model.pt"]
+
+
 @pytest.mark.parametrize(
     "edit, match",
     [
-        (lambda p: p["architecture"].update(num_objects=4), r"'seg_stream\.out\.conv\.weight' has shape \(4, 64, 1, 1\).*\(5, 64, 1, 1\)"),
-        (lambda p: p["architecture"].update(backbone="darknet53"), r"missing key 'encoder\.stem\.conv\.weight'|has shape"),
-        (lambda p: p["state_dict"].pop("reg_stream.up16.up.bn.running_mean"), r"missing key 'reg_stream\.up16\.up\.bn\.running_mean'"),
+        (
+            lambda p: p["architecture"].update(num_objects=4),
+            r"'seg_stream\.out\.conv\.weight' has shape \(4, 64, 1, 1\).*\(5, 64, 1, 1\)",
+        ),
+        (
+            lambda p: p["architecture"].update(backbone="darknet53"),
+            r"missing key 'encoder\.stem\.conv\.weight'|has shape",
+        ),
+        (
+            lambda p: p["state_dict"].pop("reg_stream.up16.up.bn.running_mean"),
+            r"missing key 'reg_stream\.up16\.up\.bn\.running_mean'",
+        ),
         (lambda p: p["state_dict"].update(extra_head=torch.zeros(2)), r"unexpected key 'extra_head'"),
         (lambda p: p["architecture"].update(backbone="vgg"), r"bad architecture: backbone must be one of"),
         (lambda p: p.update(format_version=99), r"unsupported checkpoint format_version 99"),
         (lambda p: p.pop("format"), r"is not an e2e-segpose checkpoint"),
+        (lambda p: p["recipe"]["optim"].update(lrr=1.0), r"bad recipe: .*'lrr'"),
+        (lambda p: p.update(recipe=None), r"'recipe' must be a dict"),
+        (lambda p: p["objects"].pop(), r"'objects' must list 3 objects"),
+        (lambda p: p["objects"][2].pop("keypoints"), r"objects\[2\]: an object must be a dict with the keys"),
+        (lambda p: p["extra"].update(notes="x"), r"unknown 'extra' entries \['notes'\]"),
+        (lambda p: p["extra"]["camera"].update(K=[[1.0]]), r"camera: camera K must have shape \(3, 3\)"),
     ],
-    ids=["num_objects", "backbone", "missing", "unexpected", "unknown-backbone", "version", "no-format"],
+    ids=[
+        "num_objects", "backbone", "missing", "unexpected", "unknown-backbone", "version", "no-format",
+        "recipe-key", "no-recipe", "objects-count", "object-keys", "extra-key", "camera",
+    ],
 )
 def test_inconsistent_checkpoints_are_refused_naming_the_key(saved, edit, match):
     with pytest.raises(ValueError, match=match):
@@ -146,24 +221,31 @@ def test_foreign_files_are_refused(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "kwargs, match",
+    "changes, match",
     [
-        ({"recipe": {"lr": np.float64(0.1)}}, r"recipe\['lr'\] is a float64"),
-        ({"extra": {"hist": [1, {"a": object()}]}}, r"extra\['hist'\]\[1\]\['a'\] is a object"),
-        ({"recipe": {1.5: 2}}, r"recipe: keys must be str or int"),
-        ({"objects": OBJECTS[:2]}, r"list of 3 dicts"),
+        ({"history": [{"loss": np.float64(0.1)}]}, r"extra\['history'\]\[0\]\['loss'\] is a float64"),
+        ({"optimizer": {"state": [1, {"a": object()}]}}, r"extra\['optimizer'\]\['state'\]\[1\]\['a'\] is a object"),
+        ({"optimizer": {1.5: 2}}, r"extra\['optimizer'\]: keys must be str or int"),
+        ({"objects": OBJECTS[:2]}, r"list of 3 records"),
         ({"objects": [OBJECTS[0]] * 3}, r"distinct"),
-        ({"objects": [{"obj_id": "1", "name": "ape"}] + OBJECTS[1:]}, r"objects\[0\] needs an int 'obj_id'"),
+        ({"objects": [{"obj_id": 1, "name": "ape"}] + OBJECTS[1:]}, r"objects\[0\] must be an ObjectRecord"),
+        ({"recipe": RECIPE.to_dict()}, r"checkpoint.recipe must be a Recipe"),
+        ({"network": torch.nn.Linear(2, 2)}, r"checkpoint.network must be a SegPoseNet"),
     ],
-    ids=["numpy-scalar", "object", "key", "count", "duplicate", "id-type"],
+    ids=["numpy-scalar", "object", "key", "count", "duplicate", "dict-object", "dict-recipe", "other-model"],
 )
-def test_save_refuses_what_weights_only_cannot_load(model, tmp_path, kwargs, match):
-    args = {"recipe": RECIPE, "objects": OBJECTS, **kwargs}
+def test_save_refuses_what_weights_only_cannot_load(checkpoint, tmp_path, changes, match):
     with pytest.raises(ValueError, match=match):
-        save_checkpoint(tmp_path / "bad.pt", model, **args)
+        save_checkpoint(tmp_path / "bad.pt", replace(checkpoint, **changes))
     assert list(tmp_path.iterdir()) == []
 
 
-def test_save_refuses_other_models(tmp_path):
-    with pytest.raises(ValueError, match="SegPoseNet"):
-        save_checkpoint(tmp_path / "bad.pt", torch.nn.Linear(2, 2), recipe={}, objects=[])  # type: ignore[arg-type]
+def test_records_and_cameras_refuse_bad_fields():
+    with pytest.raises(ValueError, match="int obj_id"):
+        ObjectRecord("1", "ape", False, 0.1, KEYPOINTS)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"keypoints must have shape \(N, 3\)"):
+        ObjectRecord(1, "ape", False, 0.1, KEYPOINTS[:, :2])
+    with pytest.raises(ValueError, match="positive ints"):
+        Camera(CAMERA.K, 128.0, 96)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="must be a Checkpoint"):
+        save_checkpoint("x.pt", {"network": None})  # type: ignore[arg-type]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 
 import pytest
 import torch
@@ -49,27 +50,31 @@ def test_interrupted_training_resumes_to_the_same_weights(tiny_root, tiny_recipe
     train_baseline(recipe, tiny_root, tmp_path / "resumed", resume=True)
     assert [int(r["epoch"]) for r in _rows(tmp_path / "resumed")] == [1, 2, 3]
 
-    a, meta_a = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
-    b, meta_b = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
-    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+    a = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
+    for (name, x), y in zip(a.network.state_dict().items(), b.network.state_dict().values()):
         torch.testing.assert_close(x, y, msg=name)
-    assert meta_a["extra"]["history"][-1]["loss"] == pytest.approx(meta_b["extra"]["history"][-1]["loss"])
+    assert a.history[-1]["loss"] == pytest.approx(b.history[-1]["loss"])
 
 
 def test_training_lowers_the_loss_and_checkpoints_are_self_describing(tiny_root, tiny_recipe, tmp_path):
     history = train_baseline(tiny_recipe(epochs=6, lr=3e-3), tiny_root, tmp_path / "run")
     assert history[-1]["loss"] < 0.9 * history[0]["loss"]
-    _, meta = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
-    assert meta["recipe"]["name"] == "tiny" and meta["recipe"]["optim"]["epochs"] == 6
-    assert [o["obj_id"] for o in meta["objects"]] == [1, 2, 3, 4, 5, 6]
-    assert len(meta["objects"][0]["keypoints"]) == 8 and meta["extra"]["camera"]["width"] == 128
+    run = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert run.recipe == tiny_recipe(epochs=6, lr=3e-3) and (run.epoch, len(run.history)) == (5, 6)
+    assert [o.obj_id for o in run.objects] == [1, 2, 3, 4, 5, 6]
+    assert run.objects[0].keypoints.shape == (8, 3) and run.camera.size == (128, 96)
+    assert len(run.class_weights) == 7 and run.optimizer is not None and run.init is None
 
     exported = export_weights(tmp_path / "run" / "checkpoint.pt", tmp_path / "shared.pt")
     assert exported.stat().st_size < 0.4 * (tmp_path / "run" / "checkpoint.pt").stat().st_size  # Adam: a third
-    installed = install_pretrained(exported, tmp_path / "demo", meta["recipe"])
+    shared = load_checkpoint(exported)
+    assert shared.optimizer is None and shared.epoch == 5
+    assert (shared.history, shared.class_weights) == (run.history, run.class_weights)
+    installed = install_pretrained(exported, tmp_path / "demo", run.recipe)
     assert [int(r["epoch"]) for r in _rows(tmp_path / "demo")] == list(range(1, 7))
     assert (tmp_path / "demo" / "loss.png").is_file() and installed.is_file()
-    other = dict(meta["recipe"], name="other")
+    other = replace(run.recipe, name="other")
     with pytest.raises(ValueError, match="recipe name"):
         install_pretrained(exported, tmp_path / "demo2", other)
     with pytest.raises(ValueError, match="not a resumable"):
@@ -77,8 +82,6 @@ def test_training_lowers_the_loss_and_checkpoints_are_self_describing(tiny_root,
 
 
 def test_images_of_another_size_than_the_recipe_are_refused(tiny_root, tiny_recipe, tmp_path):
-    from dataclasses import replace
-
     recipe = tiny_recipe(epochs=1)
     recipe = replace(recipe, data=replace(recipe.data, image_width=160))
     with pytest.raises(ValueError, match="128x96.*160x96"):
@@ -92,27 +95,28 @@ def test_warm_start_copies_the_weights_and_refuses_other_networks(tiny_root, tin
 
     first = tmp_path / "first" / "checkpoint.pt"
     train_baseline(tiny_recipe(epochs=1), tiny_root, first.parent)
-    source, meta = load_checkpoint(first)
+    source = load_checkpoint(first)
     objects = BopDataset(tiny_root, "train").objects
 
     model = SegPoseNet(len(objects), backbone="tiny")
     initial_weights(model, first, objects)
-    for (name, x), y in zip(model.state_dict().items(), source.state_dict().values()):
+    for (name, x), y in zip(model.state_dict().items(), source.network.state_dict().values()):
         torch.testing.assert_close(x, y, msg=name)
 
     history = train_baseline(tiny_recipe(epochs=1), tiny_root, tmp_path / "warm", init=first)
-    _, warm_meta = load_checkpoint(tmp_path / "warm" / "checkpoint.pt")
-    assert warm_meta["extra"]["init"] == str(first) and len(history) == 1
-    assert history[0]["loss"] < meta["extra"]["history"][0]["loss"]  # starts where the first run ended
+    assert load_checkpoint(tmp_path / "warm" / "checkpoint.pt").init == str(first) and len(history) == 1
+    assert history[0]["loss"] < source.history[0]["loss"]  # starts where the first run ended
     # resuming reads the run's own checkpoint, not the init file, and keeps the record of it
     first.rename(first.with_name("moved.pt"))
     train_baseline(tiny_recipe(epochs=2), tiny_root, tmp_path / "warm", resume=True, init=first)
     train_baseline(tiny_recipe(epochs=3), tiny_root, tmp_path / "warm", resume=True)
-    _, resumed = load_checkpoint(tmp_path / "warm" / "checkpoint.pt")
-    assert resumed["extra"]["init"] == str(first) and len(resumed["extra"]["history"]) == 3
+    resumed = load_checkpoint(tmp_path / "warm" / "checkpoint.pt")
+    assert resumed.init == str(first) and len(resumed.history) == 3
     first.with_name("moved.pt").rename(first)
 
-    other = save_checkpoint(tmp_path / "other.pt", SegPoseNet(len(objects), num_keypoints=4, backbone="tiny"), recipe={}, objects=meta["objects"])
+    other = save_checkpoint(
+        tmp_path / "other.pt", replace(source, network=SegPoseNet(len(objects), num_keypoints=4, backbone="tiny"))
+    )
     with pytest.raises(ValueError, match="architecture"):
         initial_weights(model, other, objects)
     with pytest.raises(ValueError, match="objects"):
@@ -124,11 +128,9 @@ def test_warm_start_copies_the_weights_and_refuses_other_networks(tiny_root, tin
 def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_recipe, tmp_path):
     """The fast CPU settings change the arithmetic, not the network: float32 outputs within bfloat16
     rounding of the plain forward pass, float32 weights, a checkpoint that loads as any other."""
-    from dataclasses import replace
-
     from e2e_segpose.model import SegPoseNet
+    from e2e_segpose.recipe import OptimConfig
     from e2e_segpose.train.baseline import prepare_model, training_forward
-    from e2e_segpose.train.recipe import OptimConfig
 
     torch.manual_seed(0)
     net = SegPoseNet(3, 8, backbone="tiny").eval()
@@ -146,5 +148,5 @@ def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_r
     recipe = replace(recipe, optim=replace(recipe.optim, precision="bf16", channels_last=True))
     history = train_baseline(recipe, tiny_root, tmp_path / "fast")
     assert history[-1]["loss"] < history[0]["loss"]
-    model, _ = load_checkpoint(tmp_path / "fast" / "checkpoint.pt")
+    model = load_checkpoint(tmp_path / "fast" / "checkpoint.pt").network
     assert all(p.dtype == torch.float32 for p in model.parameters())

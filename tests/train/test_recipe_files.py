@@ -1,13 +1,10 @@
+"""The shipped recipe files and recipe files on disk; the paper's learning-rate schedule."""
+
 import pytest
 
+from e2e_segpose.recipe import OptimConfig, Recipe
 from e2e_segpose.train.baseline import step_decay
-from e2e_segpose.train.recipe import OptimConfig, Recipe, load_recipe
-
-
-def test_paper_defaults():
-    r = Recipe()
-    assert (r.data.input_width, r.data.input_height) == (608, 608)
-    assert r.optim.lr == 1e-3 and r.optim.momentum == 0.9 and r.optim.weight_decay == 5e-4 and r.optim.batch_size == 8
+from e2e_segpose.train.recipe import load_recipe
 
 
 def test_step_decay_divides_by_ten_at_50_75_90_percent():
@@ -18,7 +15,9 @@ def test_step_decay_divides_by_ten_at_50_75_90_percent():
     assert lr(270) == pytest.approx(1e-6) and lr(299) == pytest.approx(1e-6)
 
 
-@pytest.mark.parametrize("name, epochs, backbone", [("lmo", 300, "darknet53"), ("ycbv", 30, "darknet53"), ("demo", None, "tiny")])
+@pytest.mark.parametrize(
+    "name, epochs, backbone", [("lmo", 300, "darknet53"), ("ycbv", 30, "darknet53"), ("demo", None, "tiny")]
+)
 def test_shipped_recipes_load(name, epochs, backbone):
     r = load_recipe(name)
     assert r.model.backbone == backbone
@@ -27,28 +26,13 @@ def test_shipped_recipes_load(name, epochs, backbone):
     assert Recipe.from_dict(r.to_dict()) == r
 
 
-def test_unknown_keys_and_bad_sizes_are_errors(tmp_path):
-    with pytest.raises(ValueError, match="lrr"):
-        Recipe.from_dict({"optim": {"lrr": 1.0}})
-    with pytest.raises(ValueError, match="unknown table"):
-        Recipe.from_dict({"optimiser": {}})
-    with pytest.raises(ValueError, match="input_width"):
-        Recipe.from_dict({"data": {"input_width": 600}})
+def test_bad_and_missing_files_are_errors(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[optim\nlr = ")
     with pytest.raises(ValueError, match="bad.toml"):
         load_recipe(bad)
     with pytest.raises(FileNotFoundError, match="nope"):
         load_recipe("nope")
-
-
-@pytest.mark.parametrize(
-    "table, key, value",
-    [("optim", "precision", "fp16"), ("optim", "channels_last", "yes"), ("data", "canonical_symmetric", 1)],
-)
-def test_bad_compute_and_target_settings_are_errors(table, key, value):
-    with pytest.raises(ValueError, match=key):
-        Recipe.from_dict({table: {key: value}})
 
 
 def test_paper_recipes_keep_the_paper_settings():

@@ -10,15 +10,14 @@ import numpy as np
 import pytest
 
 from e2e_segpose.cli import main
-from e2e_segpose.pipeline import match_objects
 
 
 @pytest.fixture(scope="module")
 def trained(tiny_root, tmp_path_factory):
-    """A one-epoch tiny checkpoint on the tiny dataset (enough to exercise the pipeline)."""
+    """A one-epoch tiny checkpoint on the tiny dataset (enough to exercise the commands)."""
     from e2e_segpose.data.bop_dataset import BopDataset
+    from e2e_segpose.recipe import Recipe
     from e2e_segpose.train.baseline import train_baseline
-    from e2e_segpose.train.recipe import Recipe
 
     # the tiny images' own size, unresized (``from conftest import`` would find tests/data/conftest.py)
     h, w = BopDataset(tiny_root, "train")[0].image.shape[:2]
@@ -91,14 +90,6 @@ def test_a_dataset_of_other_objects_is_refused(trained, tiny_root, tmp_path, cap
     assert main(["eval", str(trained), "--data", str(other), "--split", "train", "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "checkpoint's object" in err and "1 (can)" in err
-
-
-def test_match_objects_orders_by_checkpoint_and_overrides_symmetry(objects):
-    records = [{"obj_id": 5, "name": "duck"}, {"obj_id": 1, "name": "can"}]
-    chosen = match_objects(records, objects, symmetric_ids=[5])
-    assert [o.obj_id for o in chosen] == [5, 1] and chosen[0].symmetric and not chosen[1].symmetric
-    with pytest.raises(ValueError, match="9 \\(ghost\\)"):
-        match_objects([{"obj_id": 9, "name": "ghost"}], objects)
 
 
 def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained, tiny_root, tmp_path, capsys):

@@ -1,0 +1,31 @@
+"""A checkpoint paired with a dataset: class order, symmetry overrides, objects the dataset lacks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from e2e_segpose.model import SegPoseNet, save_checkpoint
+from e2e_segpose.model.checkpoint import Checkpoint, ObjectRecord
+from e2e_segpose.recipe import Recipe
+from e2e_segpose.trained import load_trained, match_objects
+
+
+def test_match_objects_orders_by_checkpoint_and_overrides_symmetry(objects):
+    records = [ObjectRecord.of(objects[4]), ObjectRecord.of(objects[0])]
+    chosen = match_objects(records, objects, symmetric_ids=[5])
+    assert [o.obj_id for o in chosen] == [5, 1] and chosen[0].symmetric and not chosen[1].symmetric
+    ghost = ObjectRecord(9, "ghost", False, 0.1, objects[0].keypoints)
+    with pytest.raises(ValueError, match="9 \\(ghost\\)"):
+        match_objects([ghost], objects)
+
+
+def test_load_trained_pairs_the_classes_with_the_dataset_under_the_recipe(objects, tmp_path):
+    recipe = Recipe.from_dict({"model": {"backbone": "tiny"}, "data": {"symmetric_ids": [1], "input_width": 320}})
+    records = [ObjectRecord.of(o) for o in (objects[2], objects[0])]
+    path = save_checkpoint(tmp_path / "c.pt", Checkpoint(SegPoseNet(2, backbone="tiny"), recipe, records))
+    trained = load_trained(path, objects)
+    assert [o.obj_id for o in trained.objects] == [3, 1] and [o.symmetric for o in trained.objects] == [False, True]
+    assert trained.recipe == recipe and trained.recipe.data.input_size == (320, 608)
+    assert not trained.network.training and trained.network.num_objects == 2
+    assert all(p.device == torch.device("cpu") for p in trained.network.parameters())
