@@ -39,7 +39,8 @@ from e2e_segpose.evaluate import evaluate, write_report
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.train.baseline import paper_loss, prepare_model, training_class_weights, training_forward
 from e2e_segpose.train.dataset import TrainingSet, collate
-from e2e_segpose.train.recipe import Recipe, load_recipe
+from e2e_segpose.recipe import Recipe
+from e2e_segpose.train.recipe import load_recipe
 
 STRATEGIES = ("NF", "HC", "B-10", "oracle")
 

@@ -25,7 +25,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     parser.add_argument("--recipe", default="demo", help="training recipe (default demo)")
     parser.add_argument(
-        "--n-train", type=int, default=3000, help="training images, synthesised only to train (default 3000)"
+        "--n-train", type=int, default=3000, help="training images (default 3000; also the fine-tuning set of compare)"
     )
     parser.add_argument("--n-test", type=int, default=300, help="held-out test images (default 300)")
     parser.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
@@ -75,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     if args.pretrained is not None and not checkpoint.exists():  # a bad file is found before the synthesis
         install_pretrained(args.pretrained, out / "train", recipe)
     print(f"[1/3] synthetic data in {data}")
-    if args.pretrained is None:
-        generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
+    # the training split also with --pretrained: `segpose compare` fine-tunes on it
+    generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
     generate_split(data, "test", n=args.n_test, seed=1, occlusion="heavy", workers=args.workers, **size)
 
     if args.pretrained is not None:
