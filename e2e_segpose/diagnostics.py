@@ -47,7 +47,9 @@ class KeypointDiagnostics:
         skipped: images the caller could not make grid targets for (counted, not added).
     """
 
-    def __init__(self, objects: Sequence[ObjectModel], input_size: tuple[int, int], conf_threshold: float = 0.5) -> None:
+    def __init__(
+        self, objects: Sequence[ObjectModel], input_size: tuple[int, int], conf_threshold: float = 0.5
+    ) -> None:
         self.objects = list(objects)
         self.input_size = (int(input_size[0]), int(input_size[1]))
         self.conf_threshold = float(conf_threshold)
@@ -75,19 +77,27 @@ class KeypointDiagnostics:
                     f"output's grid {(s_h, s_w)} with {n} keypoints"
                 )
         size = torch.tensor(self.input_size, dtype=torch.float64)  # normalised [0, 1] -> px, (2,)
-        predicted = output.keypoints().detach().to("cpu", torch.float64).permute(0, 3, 4, 1, 2) * size  # (B, S_h, S_w, N, 2)
-        centres_px = (cell_centres(s_h, s_w, dtype=torch.float64) / KEYPOINT_SCALE).permute(1, 2, 0)[:, :, None, :] * size
+        predicted = (
+            output.keypoints().detach().to("cpu", torch.float64).permute(0, 3, 4, 1, 2) * size
+        )  # (B, S_h, S_w, N, 2)
+        centres_px = (cell_centres(s_h, s_w, dtype=torch.float64) / KEYPOINT_SCALE).permute(1, 2, 0)[
+            :, :, None, :
+        ] * size
         confidences = output.confidences().detach().to("cpu", torch.float64).permute(0, 2, 3, 1)  # (B, S_h, S_w, N)
         seg_class = output.seg_logits.detach().argmax(dim=1).cpu()  # (B, S_h, S_w)
         for i, target in enumerate(targets):
-            truth = torch.from_numpy(np.asarray(target.kp2d, dtype=np.float64)) / KEYPOINT_SCALE * size  # (S_h, S_w, N, 2)
+            truth = (
+                torch.from_numpy(np.asarray(target.kp2d, dtype=np.float64)) / KEYPOINT_SCALE * size
+            )  # (S_h, S_w, N, 2)
             cls = torch.from_numpy(np.asarray(target.cls))
             for k in cls.unique().tolist():
                 if k == 0 or k not in self._errors:
                     continue
                 cells = cls == k
                 self._errors[k].append((predicted[i][cells] - truth[cells]).norm(dim=-1).numpy().ravel())
-                self._centre_errors[k].append((centres_px.expand_as(truth)[cells] - truth[cells]).norm(dim=-1).numpy().ravel())
+                self._centre_errors[k].append(
+                    (centres_px.expand_as(truth)[cells] - truth[cells]).norm(dim=-1).numpy().ravel()
+                )
                 self._confidences[k].append(confidences[i][cells].numpy().ravel())
                 self._seg_hits[k].append((seg_class[i][cells] == k).numpy())
 
@@ -133,4 +143,6 @@ def write_keypoint_table(rows: Sequence[dict[str, float | int | str]], out_dir: 
         writer = csv.DictWriter(f, fieldnames=header)
         writer.writeheader()
         writer.writerows(rows)
-    (out / "keypoints.md").write_text(markdown_table(header, [[table_number(v) for v in row.values()] for row in rows]))
+    (out / "keypoints.md").write_text(
+        markdown_table(header, [[table_number(v) for v in row.values()] for row in rows])
+    )

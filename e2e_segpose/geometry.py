@@ -1,4 +1,4 @@
-"""Camera projection, rigid transforms and rotation conversions.
+"""Camera projection, rigid transforms, camera and pose matrices, random rotations.
 
 Conventions: metres; object-to-camera pose ``x_cam = R @ X + t`` with ``R (..., 3, 3)`` and
 ``t (..., 3)``; OpenCV camera (x right, y down, z forward) with pixel centres at integer
@@ -7,17 +7,13 @@ coordinates.
 ``transform_points``, ``project`` and ``project_points`` (from :mod:`e2e_segpose.layers.camera`)
 accept either NumPy arrays or torch tensors (they only use operators both share), so the same
 code serves the metrics (NumPy) and the network/PnP hot paths (batched torch).
-``axis_angle_to_rotation_matrix`` is the PnP layer's (:mod:`e2e_segpose.layers.so3`, bit-identical
-to kornia's); ``rotation_matrix_to_axis_angle`` is kornia's.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from e2e_segpose.layers.camera import project, project_points, transform_points
-from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
 
 __all__ = [
     "transform_points",
@@ -26,8 +22,6 @@ __all__ = [
     "intrinsics_matrix",
     "pose_matrix",
     "random_rotation",
-    "axis_angle_to_rotation_matrix",
-    "rotation_matrix_to_axis_angle",
 ]
 
 

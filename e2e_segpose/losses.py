@@ -1,6 +1,6 @@
 """Training losses of the paper: focal segmentation loss, keypoint position and confidence losses.
 
-``L = L_seg + beta * L_pos + gamma * L_conf`` (DESIGN.md, "The paper's recipe"):
+``L = L_seg + beta * L_pos + gamma * L_conf`` (``docs/training.md``, "Baseline (paper-faithful)"):
 
 - ``L_seg``: focal loss (Lin et al. 2017) per grid cell, each cell weighted by the
   median-frequency weight of its target class (Eigen & Fergus 2015; see
@@ -311,7 +311,10 @@ _MIN_DEPTH = 1e-3
 def _pose_points(R, t, R_gt, t_gt, points) -> tuple[torch.Tensor, torch.Tensor]:
     """Model points ``(I, P, 3)`` under the estimated and the ground-truth poses (shapes checked)."""
     if R.shape[-2:] != (3, 3) or R.shape != R_gt.shape or t.shape != t_gt.shape or t.shape != R.shape[:-1]:
-        raise ValueError(f"R, R_gt must be (I, 3, 3) and t, t_gt (I, 3); got {tuple(R.shape)}, {tuple(R_gt.shape)}, {tuple(t.shape)}, {tuple(t_gt.shape)}")
+        raise ValueError(
+            f"R, R_gt must be (I, 3, 3) and t, t_gt (I, 3); "
+            f"got {tuple(R.shape)}, {tuple(R_gt.shape)}, {tuple(t.shape)}, {tuple(t_gt.shape)}"
+        )
     if points.ndim != 3 or points.shape[0] != R.shape[0] or points.shape[2] != 3:
         raise ValueError(f"points must be (I, P, 3) with I = {R.shape[0]}, got {tuple(points.shape)}")
     return transform_points(R, t, points), transform_points(R_gt, t_gt, points)

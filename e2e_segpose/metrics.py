@@ -45,7 +45,6 @@ __all__ = [
     "REP_THRESHOLD_PX",
     "ADD_THRESHOLD_FRACTION",
     "is_correct",
-    "pose_accuracy",
     "InstanceResult",
     "evaluate_instance",
     "TableRow",
@@ -158,22 +157,6 @@ def is_correct(error: float | None, threshold: float) -> bool:
     return error is not None and bool(error < threshold)
 
 
-def pose_accuracy(errors: Sequence[float | None], thresholds: float | Sequence[float]) -> float:
-    """Percentage (0..100) of ``errors`` below their threshold (one shared or one per error).
-
-    Raises:
-        ValueError: ``errors`` is empty or ``thresholds`` has the wrong length.
-    """
-    if len(errors) == 0:
-        raise ValueError("errors must not be empty")
-    limits = np.asarray(thresholds, dtype=np.float64)
-    if limits.ndim == 0:
-        limits = np.full(len(errors), float(limits))
-    if limits.shape != (len(errors),):
-        raise ValueError(f"thresholds must be a scalar or have shape ({len(errors)},), got {limits.shape}")
-    return 100.0 * sum(is_correct(e, float(lim)) for e, lim in zip(errors, limits)) / len(errors)
-
-
 @dataclass(frozen=True)
 class InstanceResult:
     """The errors of one ground-truth instance.
@@ -243,7 +226,9 @@ def evaluate_instance(
         add_m=distance(R_est, t_est, R_gt, t_gt, model.points),
         diameter=model.diameter,
         symmetric=model.symmetric,
-        depth_ratio=float(np.asarray(t_est, dtype=np.float64).reshape(3)[2] / np.asarray(t_gt, dtype=np.float64).reshape(3)[2]),
+        depth_ratio=float(
+            np.asarray(t_est, dtype=np.float64).reshape(3)[2] / np.asarray(t_gt, dtype=np.float64).reshape(3)[2]
+        ),
     )
 
 
@@ -293,7 +278,14 @@ class ResultsTable:
         """A Markdown table: symmetric objects starred, percentages with one decimal."""
         columns = ["Object", "obj_id", "Instances", "Detected", "REP-5px (%)", "ADD-0.1d (%)"]
         rows = [
-            [f"{r.label}*" if r.symmetric else r.label, "" if r.obj_id is None else r.obj_id, r.instances, r.detected, f"{r.rep_5px:.1f}", f"{r.add_01d:.1f}"]
+            [
+                f"{r.label}*" if r.symmetric else r.label,
+                "" if r.obj_id is None else r.obj_id,
+                r.instances,
+                r.detected,
+                f"{r.rep_5px:.1f}",
+                f"{r.add_01d:.1f}",
+            ]
             for r in (*self.rows, self.average)
         ]
         return markdown_table(columns, rows, align="l" + "r" * 5)

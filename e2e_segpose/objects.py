@@ -140,8 +140,8 @@ class ObjectModel:
     ) -> "ObjectModel":
         """Load a PLY/OBJ mesh file; ``unit_scale`` converts file units to metres (BOP: mm -> 0.001).
 
-        Extra keyword arguments (``symmetric``, ``symmetry_axis``, ``diameter`` in metres, ``keypoints``, ``num_points``,
-        ``seed``) go to :meth:`from_mesh`.
+        Extra keyword arguments (``symmetric``, ``symmetry_axis``, ``diameter`` in metres, ``keypoints``,
+        ``num_points``, ``seed``) go to :meth:`from_mesh`.
 
         Raises:
             FileNotFoundError: ``path`` does not exist.

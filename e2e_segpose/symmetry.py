@@ -39,7 +39,9 @@ class SymmetryAxis:
         direction = np.asarray(self.direction, dtype=np.float64).reshape(-1)
         origin = np.asarray(self.origin, dtype=np.float64).reshape(-1)
         if direction.shape != (3,) or origin.shape != (3,):
-            raise ValueError(f"SymmetryAxis: direction and origin must have 3 elements, got {direction.shape}, {origin.shape}")
+            raise ValueError(
+                f"SymmetryAxis: direction and origin must have 3 elements, got {direction.shape}, {origin.shape}"
+            )
         norm = np.linalg.norm(direction)
         if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(origin)):
             raise ValueError(f"SymmetryAxis: direction must be a finite non-zero vector, got {direction.tolist()}")

@@ -103,11 +103,11 @@ def _initial_betas(d: torch.Tensor, rho: torch.Tensor, mask: torch.Tensor, free:
             ``beta_4 = 0``: with three control points there are only three pair constraints).
     """
 
-    def column(k: int, l: int) -> torch.Tensor:
-        return (1 if k == l else 2) * d[..., k, l] * (free[:, None, k] * free[:, None, l])
+    def column(i: int, j: int) -> torch.Tensor:
+        return (1 if i == j else 2) * d[..., i, j] * (free[:, None, i] * free[:, None, j])
 
     def solve(products: list[tuple[int, int]]) -> torch.Tensor:
-        return _solve_ridge(torch.stack([column(k, l) for k, l in products], -1), rho, mask)
+        return _solve_ridge(torch.stack([column(i, j) for i, j in products], -1), rho, mask)
 
     x1 = solve([(0, 0), (0, 1), (0, 2), (0, 3)])
     x2 = solve([(0, 0), (0, 1), (1, 1)])

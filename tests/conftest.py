@@ -48,7 +48,7 @@ def objects():
     return embedded_objects()
 
 
-# a tiny rendered BOP dataset shared by the training and pipeline tests
+# a tiny rendered BOP dataset shared by the training, evaluation and CLI tests
 
 TINY_SIZE = {"image_width": 128, "image_height": 96, "input_width": 128, "input_height": 96}
 

@@ -48,7 +48,9 @@ def test_errors_confidences_and_segmentation_equal_hand_computed_values(tmp_path
     assert first["cell-centre err px"] == pytest.approx(10.0)  # (6, 8) px
     assert first["<=5px"] == 1.0 and first["seg acc"] == 1.0
     assert first["conf mean"] == pytest.approx(0.7) and first["conf>0.5"] == 1.0
-    assert second["kp err px"] == pytest.approx(0.0, abs=1e-9) and second["seg acc"] == 0.0 and second["conf>0.5"] == 0.0
+    assert (
+        second["kp err px"] == pytest.approx(0.0, abs=1e-9) and second["seg acc"] == 0.0 and second["conf>0.5"] == 0.0
+    )
     assert average["cells"] == 2 and average["kp err px"] == pytest.approx(2.5)
 
     # a second image: the prediction lands at (4 - 9, 4 - 8) px against (10, 12), error (15, 16) px
@@ -66,10 +68,14 @@ def test_mismatched_targets_are_refused():
     diagnostics = KeypointDiagnostics(embedded_objects()[:2], (W, H))
     with pytest.raises(ValueError, match="one per image"):
         diagnostics.add(_output((0.0, 0.0), (0.5, 0.5)), [])
-    other_grid = GridTargets(cls=np.zeros((4, 2), dtype=np.int64), instance=np.full((4, 2), -1), kp2d=np.zeros((4, 2, 1, 2)))
+    other_grid = GridTargets(
+        cls=np.zeros((4, 2), dtype=np.int64), instance=np.full((4, 2), -1), kp2d=np.zeros((4, 2, 1, 2))
+    )
     with pytest.raises(ValueError, match="does not match"):
         diagnostics.add(_output((0.0, 0.0), (0.5, 0.5)), [other_grid])
-    more_keypoints = GridTargets(cls=np.zeros((2, 4), dtype=np.int64), instance=np.full((2, 4), -1), kp2d=np.zeros((2, 4, 8, 2)))
+    more_keypoints = GridTargets(
+        cls=np.zeros((2, 4), dtype=np.int64), instance=np.full((2, 4), -1), kp2d=np.zeros((2, 4, 8, 2))
+    )
     with pytest.raises(ValueError, match="1 keypoints"):
         diagnostics.add(_output((0.0, 0.0), (0.5, 0.5)), [more_keypoints])
     with pytest.raises(ValueError, match="no object"):

@@ -12,6 +12,7 @@ from e2e_segpose.estimate import estimate_poses, infer, score
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import project_points
 from e2e_segpose.model.output import SegPoseOutput
+
 from synthetic_outputs import (
     BOX,
     CAMERA,
@@ -25,7 +26,6 @@ from synthetic_outputs import (
     one_object_scene,
     pose_errors,
 )
-
 
 # --------------------------------------------------------------------------------------------
 # poses from synthetic outputs

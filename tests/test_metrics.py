@@ -11,9 +11,8 @@ from e2e_segpose.metrics import (
     add,
     adds,
     evaluate_instance,
-    median_depth_ratio,
     is_correct,
-    pose_accuracy,
+    median_depth_ratio,
     rep,
     results_table,
     write_table_csv,
@@ -148,12 +147,11 @@ def test_translation_column_vector_is_accepted():
 def test_thresholds_and_accuracy():
     assert is_correct(4.9, 5.0) and not is_correct(5.0, 5.0) and not is_correct(None, 5.0)
     assert not is_correct(math.inf, 5.0)
-    assert pose_accuracy([1.0, 6.0, None, 4.0], 5.0) == pytest.approx(50.0)
-    assert pose_accuracy([0.01, 0.01], [0.02, 0.005]) == pytest.approx(50.0)
-    with pytest.raises(ValueError, match="errors"):
-        pose_accuracy([], 5.0)
-    with pytest.raises(ValueError, match="thresholds"):
-        pose_accuracy([1.0, 2.0], [1.0, 2.0, 3.0])
+    # REP-5px and ADD-0.1d (0.1 * diameter = 0.02 m here); a missed detection fails both
+    assert InstanceResult(1, 4.9, 0.019, 0.2).rep_correct and InstanceResult(1, 4.9, 0.019, 0.2).add_correct
+    assert not InstanceResult(1, 5.0, 0.021, 0.2).rep_correct and not InstanceResult(1, 5.0, 0.021, 0.2).add_correct
+    missed = InstanceResult(1, None, None, 0.2)
+    assert not missed.detected and not missed.rep_correct and not missed.add_correct
 
 
 def test_evaluate_instance_uses_symmetric_variants():

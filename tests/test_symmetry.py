@@ -42,7 +42,11 @@ def test_canonical_pose_renders_the_same(axis):
     R, t = _poses(6)
     R_c, t_c = canonical_pose(R, t, axis)
     on_axis = axis.origin + np.outer(np.linspace(-0.1, 0.1, 5), axis.direction)
-    np.testing.assert_allclose(transform_points(R_c[:, None], t_c[:, None], on_axis), transform_points(R[:, None], t[:, None], on_axis), atol=1e-12)
+    np.testing.assert_allclose(
+        transform_points(R_c[:, None], t_c[:, None], on_axis),
+        transform_points(R[:, None], t[:, None], on_axis),
+        atol=1e-12,
+    )
     np.testing.assert_allclose(np.linalg.det(R_c), 1.0, atol=1e-12)
     relative = np.transpose(R, (0, 2, 1)) @ R_c  # a rotation about the axis: keeps its direction
     np.testing.assert_allclose(relative @ axis.direction, np.broadcast_to(axis.direction, (6, 3)), atol=1e-12)
@@ -100,7 +104,9 @@ def test_grid_targets_of_a_symmetric_object_follow_the_image():
     R2, t2 = _symmetric_equivalent(R[None], t[None], can.symmetry_axis, 1.1)
 
     def targets(rotation, translation, canonical):
-        sample = Sample(image=image, K=K, instances=[Instance(obj_id=can.obj_id, R=rotation, t=translation, mask_visib=mask)])
+        sample = Sample(
+            image=image, K=K, instances=[Instance(obj_id=can.obj_id, R=rotation, t=translation, mask_visib=mask)]
+        )
         return make_grid_targets(sample, [can], canonical_symmetric=canonical)
 
     plain = [targets(R, t, False), targets(R2[0], t2[0], False)]
@@ -129,6 +135,6 @@ def test_oracle_truth_poses_symmetric_objects_canonically():
     np.testing.assert_allclose(canonical[0][1], R_can[0])
     np.testing.assert_allclose(canonical[0][2], t_can[0])
     assert not np.allclose(canonical[0][1], R)
-    for obj_id, R_i, t_i in (plain[0], plain[1], canonical[1]):  # the asymmetric carton keeps its pose
+    for _, R_i, t_i in (plain[0], plain[1], canonical[1]):  # the asymmetric carton keeps its pose
         np.testing.assert_allclose(R_i, R)
         np.testing.assert_allclose(t_i, t)

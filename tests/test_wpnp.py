@@ -9,6 +9,7 @@ from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances, instance_from_cells
 from e2e_segpose.geometry import project_points
 from e2e_segpose.wpnp import normalise_weights, padded_candidates, refine_estimates
+
 from synthetic_outputs import BOX, CAMERA, IMAGE_SIZE, one_object_scene, with_gradients
 
 

@@ -37,9 +37,9 @@ from tqdm import tqdm
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.evaluate import evaluate, write_report
 from e2e_segpose.model import SegPoseNet
+from e2e_segpose.recipe import Recipe
 from e2e_segpose.train.baseline import paper_loss, prepare_model, training_class_weights, training_forward
 from e2e_segpose.train.dataset import TrainingSet, collate
-from e2e_segpose.recipe import Recipe
 from e2e_segpose.train.recipe import load_recipe
 
 STRATEGIES = ("NF", "HC", "B-10", "oracle")
@@ -51,7 +51,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--val", required=True, help="BOP root with a held-out 'test' split")
     p.add_argument("--out", required=True, help="output folder (log.jsonl, eval_<samples>/, weights.pt)")
     p.add_argument("--recipe", default="demo")
-    p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE", help="recipe override (TOML value)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="TABLE.KEY=VALUE", help="recipe override (TOML value)"
+    )
     p.add_argument("--samples", type=int, required=True, help="training samples in all")
     p.add_argument("--evals", default="", help="comma-separated sample counts to evaluate at (the end always)")
     p.add_argument("--schedule", choices=("step", "cosine"), default="step")

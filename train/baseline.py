@@ -108,7 +108,16 @@ def training_class_weights(dataset: TrainingSet, cache: Path) -> torch.Tensor:
         dataset.objects,
     )
     weights = median_frequency_weights(frequencies)
-    cache.write_text(json.dumps({"objects": names, "frequencies": np.asarray(frequencies).tolist(), "weights": np.asarray(weights).tolist()}, indent=2))
+    cache.write_text(
+        json.dumps(
+            {
+                "objects": names,
+                "frequencies": np.asarray(frequencies).tolist(),
+                "weights": np.asarray(weights).tolist(),
+            },
+            indent=2,
+        )
+    )
     return torch.as_tensor(np.asarray(weights), dtype=torch.float32)
 
 
@@ -160,7 +169,9 @@ def train_baseline(
         raise ValueError(f"no training images in {Path(data_root) / recipe.data.split}")
     bad = [o.name for o in objects if o.num_keypoints != recipe.model.num_keypoints]
     if bad:
-        raise ValueError(f"objects {bad} do not have recipe [model] num_keypoints = {recipe.model.num_keypoints} keypoints")
+        raise ValueError(
+            f"objects {bad} do not have recipe [model] num_keypoints = {recipe.model.num_keypoints} keypoints"
+        )
     dataset = TrainingSet(samples, objects, recipe)
     (out_dir / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
     class_weights = training_class_weights(dataset, out_dir / "class_weights.json")

@@ -58,7 +58,9 @@ class TrainingSet(torch.utils.data.Dataset):
     is reproducible for a seed and a resumed run sees the same data as an uninterrupted one.
     """
 
-    def __init__(self, samples: Sequence[Sample], objects: Sequence[ObjectModel], recipe: Recipe, augment: bool = True):
+    def __init__(
+        self, samples: Sequence[Sample], objects: Sequence[ObjectModel], recipe: Recipe, augment: bool = True
+    ):
         self.samples = samples
         self.objects = list(objects)
         self.recipe = recipe
@@ -93,8 +95,12 @@ class TrainingSet(torch.utils.data.Dataset):
             "K": torch.from_numpy(np.asarray(sample.K, dtype=np.float64)),
             "indices": torch.tensor(index),
             "inst_class": torch.tensor([classes.get(inst.obj_id, 0) for inst in sample.instances], dtype=torch.int64),
-            "inst_R": torch.from_numpy(np.array([inst.R for inst in sample.instances], dtype=np.float64).reshape(-1, 3, 3)),
-            "inst_t": torch.from_numpy(np.array([inst.t for inst in sample.instances], dtype=np.float64).reshape(-1, 3)),
+            "inst_R": torch.from_numpy(
+                np.array([inst.R for inst in sample.instances], dtype=np.float64).reshape(-1, 3, 3)
+            ),
+            "inst_t": torch.from_numpy(
+                np.array([inst.t for inst in sample.instances], dtype=np.float64).reshape(-1, 3)
+            ),
         }
 
 
@@ -107,11 +113,20 @@ def _pad(values: list[torch.Tensor], key: str) -> torch.Tensor:
     padded = []
     for v in values:
         missing = size - v.shape[0]
-        fill = torch.eye(3, dtype=v.dtype).repeat(missing, 1, 1) if key == "inst_R" else v.new_zeros((missing, *v.shape[1:]))
+        fill = (
+            torch.eye(3, dtype=v.dtype).repeat(missing, 1, 1)
+            if key == "inst_R"
+            else v.new_zeros((missing, *v.shape[1:]))
+        )
         padded.append(torch.cat([v, fill]))
     return torch.stack(padded)
 
 
 def collate(items: list[dict[str, torch.Tensor]]) -> TrainingBatch:
     """Stack items of :class:`TrainingSet` into a :class:`TrainingBatch` (instances padded)."""
-    return TrainingBatch(**{key: _pad([it[key] for it in items], key) if key in _PADDED else torch.stack([it[key] for it in items]) for key in items[0]})
+    return TrainingBatch(
+        **{
+            key: _pad([it[key] for it in items], key) if key in _PADDED else torch.stack([it[key] for it in items])
+            for key in items[0]
+        }
+    )

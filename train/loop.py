@@ -2,7 +2,8 @@
 
 A training mode supplies the model, its optimiser and learning-rate schedule, a loader per epoch and a
 ``step(batch) -> dict of scalar tensors`` (key ``"loss"`` is minimised; every key is logged
-as its mean over the epoch's batches, and those starting with ``loss`` are plotted). After each epoch the loop writes, in ``out_dir``:
+as its mean over the epoch's batches, and those starting with ``loss`` are plotted). After each
+epoch the loop writes, in ``out_dir``:
 
 - ``checkpoint.pt``: the run's :class:`~e2e_segpose.model.checkpoint.Checkpoint` (weights, recipe,
   objects, class weights, camera) with the optimiser state, epoch and history, written atomically;
@@ -106,7 +107,9 @@ def fit(
     start, history = 0, []
     if run.checkpoint_path.exists():
         if not resume:
-            raise ValueError(f"{run.out_dir} already holds a training run ({CHECKPOINT_NAME}); pass --resume or another --out")
+            raise ValueError(
+                f"{run.out_dir} already holds a training run ({CHECKPOINT_NAME}); pass --resume or another --out"
+            )
         start, history = _restore(run)
         write_history_csv(history, run.out_dir / "history.csv")  # the log matches the checkpoint
         plot_history(history, run.out_dir / "loss.png", title=run.title)
@@ -126,7 +129,9 @@ def fit(
             losses = step(batch)
             loss = losses["loss"]
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at epoch {epoch + 1}: { {k: float(v) for k, v in losses.items()} }")
+                raise FloatingPointError(
+                    f"non-finite loss at epoch {epoch + 1}: { {k: float(v) for k, v in losses.items()} }"
+                )
             run.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if run.grad_clip > 0:
@@ -145,7 +150,10 @@ def fit(
         save_checkpoint(run.checkpoint_path, state)
         write_history_csv(history, run.out_dir / "history.csv")
         plot_history(history, run.out_dir / "loss.png", title=run.title)
-        tqdm.write(f"{run.title} epoch {epoch + 1}/{run.epochs}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k.startswith("loss")))
+        tqdm.write(
+            f"{run.title} epoch {epoch + 1}/{run.epochs}: "
+            + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k.startswith("loss"))
+        )
     return history
 
 

@@ -138,5 +138,3 @@ def write_results(
         + f"\nProduced by:\n\n```bash\n{command}\n```\n\nwith the recipe `{recipe_file.name}`:\n\n"
         + f"```toml\n{recipe_file.read_text().strip()}\n```\n"
     )
-
-

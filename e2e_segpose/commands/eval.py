@@ -58,4 +58,3 @@ def run(args: argparse.Namespace) -> int:
         f"{timings['detection_ms_per_object']} ms/object; tables in {args.out}"
     )
     return 0
-

@@ -6,7 +6,9 @@ import argparse
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("export", help="copy a checkpoint without the optimiser state (smaller; not resumable)")
+    parser = subparsers.add_parser(
+        "export", help="copy a checkpoint without the optimiser state (smaller; not resumable)"
+    )
     parser.add_argument("checkpoint", help="checkpoint.pt written by segpose train / finetune")
     parser.add_argument("destination", help="file to write")
     parser.set_defaults(func=run)

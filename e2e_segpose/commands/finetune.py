@@ -19,6 +19,17 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
 
     recipe, config = load_e2e_recipe(args.recipe)
-    history = finetune(args.checkpoint, with_epochs(recipe, args.epochs), config, args.data, args.out, resume=args.resume, device=args.device)
-    print(f"fine-tuned {history[-1]['epoch']} epochs; final loss {history[-1]['loss']:.4f}; checkpoint in {args.out}/checkpoint.pt")
+    history = finetune(
+        args.checkpoint,
+        with_epochs(recipe, args.epochs),
+        config,
+        args.data,
+        args.out,
+        resume=args.resume,
+        device=args.device,
+    )
+    print(
+        f"fine-tuned {history[-1]['epoch']} epochs; final loss {history[-1]['loss']:.4f}; "
+        f"checkpoint in {args.out}/checkpoint.pt"
+    )
     return 0

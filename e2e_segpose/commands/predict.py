@@ -49,7 +49,12 @@ def run(args: argparse.Namespace) -> int:
     predictions = {}
     for path, image in tqdm(list(zip(args.images, images)), desc="predict"):
         name = Path(path).stem
-        predictions[Path(path).name] = predictor.predict(image, args.strategy, figure=out / f"{name}_fig3.png", title=f"{Path(path).name} ({args.strategy})")
+        predictions[Path(path).name] = predictor.predict(
+            image, args.strategy, figure=out / f"{name}_fig3.png", title=f"{Path(path).name} ({args.strategy})"
+        )
     write_predictions(predictions, out / "poses.json")
-    print(f"{sum(len(v) for v in predictions.values())} poses in {len(images)} images; written to {out}/poses.json and {out}/*_fig3.png")
+    print(
+        f"{sum(len(v) for v in predictions.values())} poses in {len(images)} images; "
+        f"written to {out}/poses.json and {out}/*_fig3.png"
+    )
     return 0

@@ -11,7 +11,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train", help="train SegPoseNet with a recipe (the paper's losses)")
     parser.add_argument("recipe", help="recipe file or shipped recipe name (demo, lmo, ycbv)")
     add_run_arguments(parser)
-    parser.add_argument("--init", default=None, help="start from the weights of this checkpoint (same architecture and objects)")
+    parser.add_argument(
+        "--init", default=None, help="start from the weights of this checkpoint (same architecture and objects)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -21,5 +23,8 @@ def run(args: argparse.Namespace) -> int:
 
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
     history = train_baseline(recipe, args.data, args.out, resume=args.resume, device=args.device, init=args.init)
-    print(f"trained {history[-1]['epoch']} epochs; final loss {history[-1]['loss']:.4f}; checkpoint in {args.out}/checkpoint.pt")
+    print(
+        f"trained {history[-1]['epoch']} epochs; final loss {history[-1]['loss']:.4f}; "
+        f"checkpoint in {args.out}/checkpoint.pt"
+    )
     return 0

@@ -34,7 +34,7 @@ from e2e_segpose.data.image_io import read_image, read_mask
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.objects import ObjectModel
 
-__all__ = ["BopDataset", "write_sample", "write_split"]
+__all__ = ["BopDataset", "write_split"]
 
 
 def _read_targets(path: Path) -> set[tuple[int, int]]:
@@ -156,8 +156,3 @@ def write_split(split_dir: str | Path, samples: Iterable[Sample], image_format: 
         )
     for writer in writers.values():
         writer.flush()
-
-
-def write_sample(split_dir: str | Path, sample: Sample, image_format: str = "png") -> None:
-    """Write one sample into a BOP split (re-writes its scene's JSONs; use :func:`write_split` for many)."""
-    write_split(split_dir, [sample], image_format)

@@ -41,6 +41,7 @@ __all__ = [
     "write_image_files",
 ]
 
+
 def mask_bbox(mask: np.ndarray, x0: int = 0, y0: int = 0) -> tuple[int, int, int, int]:
     """BOP box ``(x, y, width, height)`` of the true pixels of ``mask (h, w)`` offset by ``(x0, y0)``.
 

@@ -3,7 +3,8 @@
 They stand in for Occluded-LINEMOD when no real dataset is at hand (``make demo`` uses them).
 Sizes are of Occluded-LINEMOD's order (diameters 10 to 25 cm); each has its own colour and
 shape. ``can`` and ``bowl`` are solids of revolution about their z axis with rotationally
-symmetric colouring, so they are flagged symmetric (ADD-S) with that axis; the other four are asymmetric in shape and colour.
+symmetric colouring, so they are flagged symmetric (ADD-S) with that axis; the other four are
+asymmetric in shape and colour.
 
 | id | name   | shape                              | symmetric |
 |----|--------|------------------------------------|-----------|

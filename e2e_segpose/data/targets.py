@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import numpy as np
-import torch
 
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.geometry import project, transform_points
@@ -42,7 +41,6 @@ from e2e_segpose.symmetry import canonical_pose
 __all__ = [
     "GridTargets",
     "make_grid_targets",
-    "collate_targets",
     "pixel_class_map",
     "class_pixel_frequencies",
     "median_frequency_weights",
@@ -83,34 +81,6 @@ class GridTargets:
     def foreground(self) -> np.ndarray:
         """``(S_h, S_w)`` bool mask of the object cells (the mask M of the regression losses)."""
         return self.cls > 0
-
-    def to_tensors(self) -> dict[str, torch.Tensor]:
-        """The targets as torch tensors: ``cls``, ``instance`` ``(S_h, S_w)`` int64 and
-        ``kp2d`` ``(S_h, S_w, N, 2)`` float32."""
-        return {
-            "cls": torch.from_numpy(np.ascontiguousarray(self.cls)),
-            "instance": torch.from_numpy(np.ascontiguousarray(self.instance)),
-            "kp2d": torch.from_numpy(np.ascontiguousarray(self.kp2d)),
-        }
-
-
-def collate_targets(targets: Sequence[GridTargets]) -> dict[str, torch.Tensor]:
-    """Stack per-image targets into a batch.
-
-    Returns:
-        ``cls`` and ``instance`` ``(B, S_h, S_w)`` int64, ``kp2d`` ``(B, S_h, S_w, N, 2)`` float32
-        (permute to ``(B, N, 2, S_h, S_w)`` to match ``SegPoseOutput.kp_offsets``).
-
-    Raises:
-        ValueError: ``targets`` is empty or its grids / keypoint counts differ.
-    """
-    if len(targets) == 0:
-        raise ValueError("targets must not be empty")
-    shapes = {t.kp2d.shape for t in targets}
-    if len(shapes) != 1:
-        raise ValueError(f"targets must share grid size and keypoint count, got kp2d shapes {sorted(shapes)}")
-    tensors = [t.to_tensors() for t in targets]
-    return {key: torch.stack([t[key] for t in tensors]) for key in tensors[0]}
 
 
 def _class_of_obj_id(objects: Sequence[ObjectModel]) -> dict[int, int]:

@@ -19,6 +19,7 @@ from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.fusion.selection import correspondences
 from e2e_segpose.geometry import project_points
+
 from synthetic_outputs import BOX, CAMERA, GRID, IMAGE_SIZE, SyntheticOutput, cells_covering, grid_mask, make_pose
 
 NUM_CLASSES = 8

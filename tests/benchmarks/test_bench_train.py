@@ -28,7 +28,9 @@ def test_bench_demo_train_step(benchmark, setting):
     torch.manual_seed(0)
     model = prepare_model(SegPoseNet(OBJECTS, KEYPOINTS, backbone=recipe.model.backbone).train(), optim)
     optimizer = make_optimizer(model.parameters(), optim)
-    criterion = SegPoseLoss(torch.ones(OBJECTS + 1), beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau)
+    criterion = SegPoseLoss(
+        torch.ones(OBJECTS + 1), beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau
+    )
     images = torch.rand(BATCH, 3, HEIGHT, WIDTH)
     grid = (HEIGHT // 8, WIDTH // 8)
     labels = torch.randint(0, OBJECTS + 1, (BATCH, *grid))

@@ -8,11 +8,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from bop_layouts import write_lmo, write_ycbv
 
-from e2e_segpose.data.bop_dataset import BopDataset, write_sample, write_split
+from e2e_segpose.data.bop_dataset import BopDataset, write_split
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.geometry import random_rotation
+
+from bop_layouts import write_lmo, write_ycbv
 
 
 @pytest.fixture
@@ -133,7 +134,7 @@ def test_write_then_read_round_trip(tmp_path, rng):
     assert info["2"][0]["px_count_visib"] == int(by_id[(0, 2)].instances[0].mask_visib.sum())
     # adding one image to an existing scene keeps the others
     extra = _random_sample(rng, 0, 9, [4])
-    write_sample(tmp_path / "train", extra)
+    write_split(tmp_path / "train", [extra])
     assert BopDataset(tmp_path, "train").image_ids == [(0, 0), (0, 2), (0, 9), (1, 0), (1, 4)]
 
 

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from bop_layouts import write_lmo
 
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.bop_models import read_models, write_models
 from e2e_segpose.symmetry import SymmetryAxis
+
+from bop_layouts import write_lmo
 
 
 @pytest.fixture

@@ -6,9 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
-from bop_layouts import write_lmo
 
 from e2e_segpose.data.bop_scene import read_scene
+
+from bop_layouts import write_lmo
 
 
 @pytest.fixture

@@ -1,13 +1,10 @@
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.targets import (
-    GridTargets,
     class_pixel_frequencies,
-    collate_targets,
     make_grid_targets,
     median_frequency_weights,
     pixel_class_map,
@@ -133,17 +130,12 @@ def test_empty_sample_is_all_background(two_boxes):
     assert not g.cls.any() and (g.instance == -1).all() and not g.kp2d.any()
 
 
-def test_tensors_and_collate(overlapping, two_boxes):
-    g = make_grid_targets(overlapping, two_boxes)
-    batch = collate_targets([g, make_grid_targets(_sample(), two_boxes)])
-    assert batch["cls"].shape == (2, 4, 6) and batch["cls"].dtype == torch.int64
-    assert batch["kp2d"].shape == (2, 4, 6, 8, 2) and batch["kp2d"].dtype == torch.float32
-    np.testing.assert_array_equal(batch["instance"][0].numpy(), g.instance)
-    with pytest.raises(ValueError, match="targets"):
-        collate_targets([])
-    other = GridTargets(np.zeros((2, 2), np.int64), np.zeros((2, 2), np.int64), np.zeros((2, 2, 8, 2), np.float32))
-    with pytest.raises(ValueError, match="grid size"):
-        collate_targets([g, other])
+def test_target_arrays_are_what_the_training_set_stacks(overlapping, two_boxes):
+    """``(S_h, S_w)`` int64 labels and ``(S_h, S_w, N, 2)`` float32 keypoints, as ``TrainingSet`` batches them."""
+    for g in (make_grid_targets(overlapping, two_boxes), make_grid_targets(_sample(), two_boxes)):
+        assert g.grid_size == (4, 6) and g.cls.shape == g.instance.shape == (4, 6)
+        assert g.cls.dtype == np.int64 and g.instance.dtype == np.int64
+        assert g.kp2d.shape == (4, 6, 8, 2) and g.kp2d.dtype == np.float32
 
 
 def test_validation(overlapping, two_boxes):

@@ -8,6 +8,7 @@ import torch
 
 from e2e_segpose.fusion.checks import as_numpy, as_tensor, batch_cameras, check_obj_ids, check_output, pixel_scale
 from e2e_segpose.model.output import SegPoseOutput
+
 from synthetic_outputs import CAMERA, handcrafted_output
 
 

@@ -10,6 +10,7 @@ from e2e_segpose.data.sample import Instance
 from e2e_segpose.fusion.ground_truth import match_ground_truth, project_ground_truth
 from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.geometry import project_points
+
 from synthetic_outputs import BOX, CAMERA, handcrafted_output, make_pose
 
 

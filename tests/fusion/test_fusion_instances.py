@@ -8,6 +8,7 @@ import torch
 
 from e2e_segpose.fusion.instances import detach_to_cpu, detect_instances, group_cells, instance_from_cells
 from e2e_segpose.fusion.types import FusionConfig
+
 from synthetic_outputs import IMAGE_SIZE, handcrafted_output, one_object_scene, with_gradients
 
 

@@ -9,6 +9,7 @@ from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.fusion.ransac import ransac_epnp, ransac_poses
 from e2e_segpose.fusion.types import Correspondences, FusionConfig
 from e2e_segpose.geometry import project_points
+
 from synthetic_outputs import CAMERA, handcrafted_output, make_pose, pose_errors
 
 

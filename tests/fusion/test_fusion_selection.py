@@ -9,6 +9,7 @@ import torch
 from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.fusion.selection import correspondences, select_correspondences
 from e2e_segpose.model.output import SegPoseOutput
+
 from synthetic_outputs import handcrafted_output, with_gradients
 
 

@@ -101,7 +101,7 @@ def test_covariance_is_the_scaled_inverse_gauss_newton_hessian():
     res = weighted_pnp(P.x3d, P.x2d, P.weight, P.K)
     for b in range(3):
 
-        def residuals(xi: torch.Tensor) -> torch.Tensor:
+        def residuals(xi: torch.Tensor, b: int = b) -> torch.Tensor:
             dR = axis_angle_to_rotation_matrix(xi[:3])
             uv = project_points(P.x3d[b], P.K[b], dR @ res.R[b], dR @ res.t[b] + xi[3:])
             return (P.weight[b, :, None] * (uv - P.x2d[b])).flatten()

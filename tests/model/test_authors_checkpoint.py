@@ -213,7 +213,9 @@ def test_loads_from_the_release_file(authors, tmp_path):
 
 def test_wrong_num_objects_is_named(authors):
     wrong = 21 if authors["num_objects"] == 8 else 8
-    with pytest.raises(ValueError, match=rf"num_objects={wrong}.*models\.97\.conv71\.weight.*{authors['num_objects']} objects"):
+    with pytest.raises(
+        ValueError, match=rf"num_objects={wrong}.*models\.97\.conv71\.weight.*{authors['num_objects']} objects"
+    ):
         load_authors_checkpoint(authors["state"], wrong)
 
 
@@ -221,7 +223,10 @@ def test_wrong_num_objects_is_named(authors):
     "edit, match",
     [
         (lambda s: s.pop("models.50.bn36.running_var"), r"missing key 'models\.50\.bn36\.running_var'"),
-        (lambda s: s.update({"models.124.conv91.weight": torch.zeros(1)}), r"unexpected key 'models\.124\.conv91\.weight'"),
+        (
+            lambda s: s.update({"models.124.conv91.weight": torch.zeros(1)}),
+            r"unexpected key 'models\.124\.conv91\.weight'",
+        ),
         (
             lambda s: s.update({"models.63.conv45.weight": torch.zeros(512, 1024, 3, 3)}),
             r"'models\.63\.conv45\.weight' has shape \(512, 1024, 3, 3\).*\(512, 1024, 1, 1\)",
@@ -232,7 +237,9 @@ def test_wrong_num_objects_is_named(authors):
 )
 def test_mismatching_state_dict_names_the_key(reference, edit, match):
     keys = json.loads((reference / "keys_linemod.json").read_text())
-    state = {key: torch.zeros(shape, dtype=torch.long if key.endswith("tracked") else torch.float32) for key, shape in keys}
+    state = {
+        key: torch.zeros(shape, dtype=torch.long if key.endswith("tracked") else torch.float32) for key, shape in keys
+    }
     edit(state)
     with pytest.raises(ValueError, match=match):
         load_authors_checkpoint(state, 8)

@@ -194,8 +194,19 @@ def test_overwrite_replaces_the_file(checkpoint, saved):
         (lambda p: p["extra"]["camera"].update(K=[[1.0]]), r"camera: camera K must have shape \(3, 3\)"),
     ],
     ids=[
-        "num_objects", "backbone", "missing", "unexpected", "unknown-backbone", "version", "no-format",
-        "recipe-key", "no-recipe", "objects-count", "object-keys", "extra-key", "camera",
+        "num_objects",
+        "backbone",
+        "missing",
+        "unexpected",
+        "unknown-backbone",
+        "version",
+        "no-format",
+        "recipe-key",
+        "no-recipe",
+        "objects-count",
+        "object-keys",
+        "extra-key",
+        "camera",
     ],
 )
 def test_inconsistent_checkpoints_are_refused_naming_the_key(saved, edit, match):

@@ -56,7 +56,9 @@ def test_segmentation_starts_at_the_foreground_prior():
         probs = model(torch.rand(2, 3, 64, 64)).seg_probs()
         model.seg_stream.out.conv.weight.zero_()
         exact = model(torch.rand(1, 3, 32, 32)).seg_probs()
-    torch.testing.assert_close(exact[0, :, 0, 0], torch.tensor([1 - SEG_FOREGROUND_PRIOR] + [SEG_FOREGROUND_PRIOR / 4] * 4))
+    torch.testing.assert_close(
+        exact[0, :, 0, 0], torch.tensor([1 - SEG_FOREGROUND_PRIOR] + [SEG_FOREGROUND_PRIOR / 4] * 4)
+    )
     assert abs(probs[:, 0].mean().item() - (1 - SEG_FOREGROUND_PRIOR)) < 0.01
     assert model.reg_stream.out.conv.bias.abs().max() == 0
 
@@ -74,7 +76,11 @@ def test_every_parameter_gets_a_gradient_in_training():
     model = SegPoseNet(2, backbone="tiny").train()
     out = model(torch.rand(2, 3, 64, 64))
     labels = torch.randint(0, 3, out.seg_logits.shape[:1] + out.seg_logits.shape[2:])
-    loss = torch.nn.functional.cross_entropy(out.seg_logits, labels) + out.kp_offsets.abs().mean() + out.confidences().mean()
+    loss = (
+        torch.nn.functional.cross_entropy(out.seg_logits, labels)
+        + out.kp_offsets.abs().mean()
+        + out.confidences().mean()
+    )
     loss.backward()
     for name, param in model.named_parameters():
         assert param.grad is not None and torch.isfinite(param.grad).all(), name
