@@ -15,6 +15,7 @@ def test_match_objects_orders_by_checkpoint_and_overrides_symmetry(objects):
     records = [ObjectRecord.of(objects[4]), ObjectRecord.of(objects[0])]
     chosen = match_objects(records, objects, symmetric_ids=[5])
     assert [o.obj_id for o in chosen] == [5, 1] and chosen[0].symmetric and not chosen[1].symmetric
+    assert objects[0].symmetry_axis is not None and chosen[1].symmetry_axis is None  # not symmetric: no axis
     ghost = ObjectRecord(9, "ghost", False, 0.1, objects[0].keypoints)
     with pytest.raises(ValueError, match="9 \\(ghost\\)"):
         match_objects([ghost], objects)

@@ -38,7 +38,13 @@ from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.evaluate import evaluate, write_report
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.recipe import Recipe
-from e2e_segpose.train.baseline import paper_loss, prepare_model, training_class_weights, training_forward
+from e2e_segpose.train.baseline import (
+    make_optimizer,
+    paper_loss,
+    prepare_model,
+    training_class_weights,
+    training_forward,
+)
 from e2e_segpose.train.dataset import TrainingSet, collate
 from e2e_segpose.train.recipe import load_recipe
 
@@ -120,11 +126,16 @@ def main() -> None:
     criterion = paper_loss(recipe, training_class_weights(dataset, out / "class_weights.json"))
     network = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone)
     network = prepare_model(network, recipe.optim)
-    optimizer = torch.optim.Adam(network.parameters(), lr=recipe.optim.lr, betas=(recipe.optim.momentum, 0.999))
+    optimizer = make_optimizer(network.parameters(), recipe.optim)
     held_out = BopDataset(args.val, "test")
     val = [held_out[i] for i in range(min(args.val_images, len(held_out)))]
     evals = sorted({int(x) for x in args.evals.split(",") if x} | {args.samples})
     batch_size = recipe.optim.batch_size
+    if any(e % batch_size for e in evals) or len(dataset) < batch_size:
+        raise ValueError(
+            f"--samples and --evals must be multiples of the batch size {batch_size}, and the training split "
+            f"must hold at least one batch (it holds {len(dataset)} images)"
+        )
     steps = args.samples // batch_size
     recent_pos: list[float] = []
     start, step, epoch = time.time(), 0, 0

@@ -201,6 +201,11 @@ def finetune(
     if network.backbone != recipe.model.backbone or network.num_keypoints != recipe.model.num_keypoints:
         ours, theirs = asdict(recipe.model), network.architecture
         raise ValueError(f"recipe [model] {ours} does not match the checkpoint's architecture {theirs}")
+    if base.recipe.data.canonical_symmetric != recipe.data.canonical_symmetric:
+        raise ValueError(
+            f"recipe [data] canonical_symmetric = {recipe.data.canonical_symmetric} differs from the checkpoint's "
+            f"({base.recipe.data.canonical_symmetric}): fine-tuning would train other keypoint targets"
+        )
     class_weights = base.class_weights
     if class_weights is None:
         raise ValueError(f"{checkpoint} stores no class weights: is it a baseline training checkpoint?")

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.synth import generate_split
     from e2e_segpose.device import select_device
-    from e2e_segpose.evaluate import evaluate, write_report
+    from e2e_segpose.evaluate import evaluate, oracle_truth, write_report
     from e2e_segpose.fusion.types import FusionConfig
     from e2e_segpose.predict import Predictor
     from e2e_segpose.train.baseline import train_baseline
@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     predictor = Predictor.from_checkpoint(checkpoint, device=str(device))
     for i in range(min(args.figures, len(test))):
         sample = test[i]
-        truth = [(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
+        # outlines of the truth as the network learnt it: symmetric objects in their canonical pose
+        truth = oracle_truth(sample, trained.objects, trained.recipe.data.canonical_symmetric)
         figure = figures / f"test_{i:04d}_B10.png"
         predictor.predict(sample.image, "B-10", figure=figure, title=f"test image {i} (B-10)", ground_truth=truth)
     write_readme(report, summary, recipe.name, args)

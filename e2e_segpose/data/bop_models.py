@@ -154,7 +154,7 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
         entry: dict[str, Any] = {"diameter": obj.diameter * MM_PER_M, "name": obj.name}
         entry.update({f"min_{a}": float(v) for a, v in zip("xyz", lo)})
         entry.update({f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)})
-        if obj.symmetry_axis is not None:
+        if obj.symmetric and obj.symmetry_axis is not None:
             axis = obj.symmetry_axis
             entry["symmetries_continuous"] = [
                 {"axis": axis.direction.tolist(), "offset": (axis.origin * MM_PER_M).tolist()}

@@ -50,6 +50,7 @@ def test_bench_demo_train_step(benchmark, setting):
         input=f"{WIDTH}x{HEIGHT}",
         batch=BATCH,
         threads=torch.get_num_threads(),
-        images_per_s=round(BATCH / benchmark.stats.stats.median, 2),
     )
+    if benchmark.stats is not None:  # None under --benchmark-disable
+        benchmark.extra_info["images_per_s"] = round(BATCH / benchmark.stats.stats.median, 2)
     assert torch.isfinite(torch.tensor(loss))

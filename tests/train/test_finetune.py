@@ -85,3 +85,17 @@ def test_pose_term_counts_every_known_instance_and_skips_small_and_unknown_ones(
     assert float(too_small["loss_pose"].detach()) == 0.0
     unknown = replace(batch, inst_class=torch.zeros_like(batch.inst_class))
     assert float(PoseTerm(objects, (128, 96), E2EConfig(min_cells=1))(output, unknown)["pose_seen"]) == 0.0
+
+
+def test_finetuning_refuses_other_keypoint_targets_than_the_checkpoints(tiny_root, tiny_recipe, tmp_path):
+    """A checkpoint trained on annotated poses is not fine-tuned on canonical ones (or the reverse)."""
+    from dataclasses import replace
+
+    from e2e_segpose.train.baseline import train_baseline
+    from e2e_segpose.train.finetune import finetune
+
+    recipe = tiny_recipe(epochs=1)
+    train_baseline(recipe, tiny_root, tmp_path / "base")
+    canonical = replace(recipe, data=replace(recipe.data, canonical_symmetric=True))
+    with pytest.raises(ValueError, match="canonical_symmetric"):
+        finetune(tmp_path / "base" / "checkpoint.pt", canonical, E2EConfig(), tiny_root, tmp_path / "ft")
