@@ -33,10 +33,9 @@ PRETRAINED ?= train/pretrained/demo.pt
 demo: $(STAMP)
 	$(BIN)/segpose demo --out $(DEMO_OUT) $(if $(wildcard $(PRETRAINED)),--pretrained $(PRETRAINED))
 
-# Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md.
-# Only 8 % of the CPU-trained demo network's cells pass the authors' 0.5 confidence threshold
-# (README, "What the demo shows"), hence 0 here; COMPARE_CONF=0.5 gives the authors' setting.
-COMPARE_CONF ?= 0.0
+# Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md,
+# at the authors' keypoint-confidence threshold (COMPARE_CONF=0 relaxes it).
+COMPARE_CONF ?= 0.5
 
 compare: $(STAMP)
 	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data \
