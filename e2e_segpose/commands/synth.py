@@ -45,7 +45,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def add_rotations_argument(parser: argparse.ArgumentParser, default: str) -> None:
-    """``--rotations uniform|upright`` (``e2e_segpose.data.scene_sampling.ROTATION_SAMPLERS``), shared with ``demo``."""
+    """``--rotations uniform|upright`` (``data.scene_sampling.ROTATION_SAMPLERS``), shared with ``demo``."""
     parser.add_argument(
         "--rotations",
         choices=("uniform", "upright"),
