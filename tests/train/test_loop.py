@@ -153,3 +153,16 @@ def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_r
     history = train_baseline(recipe, tiny_root, tmp_path / "fast")
     assert history[-1]["loss"] < history[0]["loss"]
     assert load_checkpoint(tmp_path / "fast" / "checkpoint.pt").recipe.optim.precision == "bf16"
+
+
+def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_path):
+    """`make demo` installs train/pretrained/demo.pt under train/recipes/demo.toml: they must agree."""
+    from pathlib import Path
+
+    from e2e_segpose.train.recipe import load_recipe
+
+    shipped = Path(__file__).resolve().parents[2] / "train" / "pretrained" / "demo.pt"
+    installed = install_pretrained(shipped, tmp_path, load_recipe("demo"))
+    checkpoint = load_checkpoint(installed)
+    assert checkpoint.recipe.data.canonical_symmetric and checkpoint.network.backbone == "tiny"
+    assert len(_rows(tmp_path)) == load_recipe("demo").optim.epochs
