@@ -11,12 +11,15 @@ report of each evaluation goes to ``OUT/eval_<samples>/``. Intermediate points o
 taken at the learning rate of that moment (no decay yet); only the last point has the full
 schedule.
 
-Example (the rows of docs/training.md)::
+Example (the rows of docs/training.md: 1000 training images, the 100-image held-out split of
+seed 101; the demo recipe "as it was" is today's with annotated poses)::
 
-    OMP_NUM_THREADS=1 python tools/learning_curve.py --data demo_out/data --val val --out runs/lc \\
-        --samples 40000 --evals 5000,10000,20000
-    OMP_NUM_THREADS=1 python tools/learning_curve.py --data demo_out/data --val val --out runs/canon \\
-        --samples 10000 --evals 5000 --set data.canonical_symmetric=true
+    segpose synth --out D --n 1000 --rotations upright --width 320 --height 240
+    segpose synth --out VAL --n 100 --heldout --rotations upright --width 320 --height 240 --seed 101
+    OMP_NUM_THREADS=1 python tools/learning_curve.py --data D --val VAL --out runs/lc \\
+        --samples 40000 --evals 5000,10000,20000 --set data.canonical_symmetric=false
+    OMP_NUM_THREADS=1 python tools/learning_curve.py --data D --val VAL --out runs/canon \\
+        --samples 10000 --evals 5000
 
 A developer tool: it is not installed with the package.
 """
