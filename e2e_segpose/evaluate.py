@@ -181,6 +181,8 @@ def evaluate(
         One :class:`Evaluation` per config, in order.
     """
     names = [str(parse_strategy(s)) for s in strategies]
+    if not names:
+        raise ValueError("strategies: give at least one fusion strategy (e.g. 'B-10')")
     if len(set(names)) != len(names):
         raise ValueError(f"strategies: duplicates in {list(strategies)}")
     if not configs:

@@ -61,3 +61,11 @@ def test_settings_scored_on_one_network_pass_equal_settings_evaluated_apart(tiny
             assert scored.strategies[name].results == alone.strategies[name].results, (config, name)
     with pytest.raises(ValueError, match="configs"):
         evaluate(model, samples, objects, input_size=(128, 96), configs=[])
+
+
+@pytest.mark.parametrize("strategies, match", [([], "at least one"), (["NF", "nf"], "duplicates")])
+def test_strategy_lists_are_checked_before_any_work(tiny_root, strategies, match):
+    dataset = BopDataset(tiny_root, "train")
+    model = SegPoseNet(len(dataset.objects), backbone="tiny")
+    with pytest.raises(ValueError, match=match):
+        evaluate(model, [dataset[0]], dataset.objects, input_size=(128, 96), strategies=strategies)

@@ -115,6 +115,10 @@ class FusionConfig:
     ransac_confidence: float = 0.99
 
     def __post_init__(self) -> None:
+        for name in ("class_threshold", "conf_threshold", "min_cell_prob"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:  # also refuses NaN
+                raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value}")
         if not self.radius > 0:
             raise ValueError(f"radius must be > 0, got {self.radius}")
         if self.min_cells < 1:

@@ -33,6 +33,10 @@ def test_settings_are_checked_and_name_what_detection_reads():
         FusionConfig(min_correspondences=3)
     with pytest.raises(ValueError, match="radius"):
         FusionConfig(radius=0.0)
+    for name in ("class_threshold", "conf_threshold", "min_cell_prob"):
+        for bad in (7.0, -0.1, float("nan")):
+            with pytest.raises(ValueError, match=name):
+                FusionConfig(**{name: bad})
     # the keypoint-confidence threshold and the RANSAC settings do not change the instances
     assert FusionConfig(conf_threshold=0.0, ransac_iterations=5).detection == FusionConfig().detection
     assert FusionConfig(class_threshold=0.1).detection != FusionConfig().detection
