@@ -114,3 +114,9 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     assert float(log["pose_capped"]) == float(log["pose_used"]) > 0
     assert "| epoch | loss_pose | pose_seen | pose_used | pose_capped |" in text
     assert 'name = "e2e_tiny"' in text
+
+
+def test_counts_are_worded_in_the_right_number():
+    from e2e_segpose.commands._shared import counted
+
+    assert (counted(1, "pose"), counted(0, "image"), counted(3, "epoch")) == ("1 pose", "0 images", "3 epochs")

@@ -1,4 +1,4 @@
-"""Arguments and recipe overrides shared by the training subcommands (not a subcommand itself)."""
+"""Arguments, recipe overrides and message wording shared by the subcommands (not a subcommand itself)."""
 
 from __future__ import annotations
 
@@ -18,3 +18,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def with_epochs(recipe, epochs: int | None):
     """``recipe`` with ``[optim] epochs`` replaced when ``epochs`` is given."""
     return recipe if epochs is None else replace(recipe, optim=replace(recipe.optim, epochs=epochs))
+
+
+def counted(count: int, noun: str) -> str:
+    """``"1 image"``, ``"3 images"``: a count with its noun in the right number (regular plurals)."""
+    return f"{count} {noun}" if count == 1 else f"{count} {noun}s"

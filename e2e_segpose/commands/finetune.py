@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from e2e_segpose.commands._shared import add_run_arguments, with_epochs
+from e2e_segpose.commands._shared import add_run_arguments, counted, with_epochs
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
     )
     print(
-        f"fine-tuned {history[-1]['epoch']} epochs; final loss {history[-1]['loss']:.4f}; "
+        f"fine-tuned {counted(history[-1]['epoch'], 'epoch')}; final loss {history[-1]['loss']:.4f}; "
         f"checkpoint in {args.out}/checkpoint.pt"
     )
     return 0

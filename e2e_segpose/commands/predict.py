@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from e2e_segpose.commands._shared import counted
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("predict", help="estimate poses in images; JSON + figures")
@@ -54,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         )
     write_predictions(predictions, out / "poses.json")
     print(
-        f"{sum(len(v) for v in predictions.values())} poses in {len(images)} images; "
+        f"{counted(sum(len(v) for v in predictions.values()), 'pose')} in {counted(len(images), 'image')}; "
         f"written to {out}/poses.json and {out}/*_fig3.png"
     )
     return 0

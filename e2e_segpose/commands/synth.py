@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from e2e_segpose.commands._shared import counted
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -79,5 +81,5 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not args.quiet,
     )
-    print(f"{result.split_dir}: {result.generated} images generated, {result.skipped} already complete")
+    print(f"{result.split_dir}: {counted(result.generated, 'image')} generated, {result.skipped} already complete")
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from e2e_segpose.commands._shared import add_run_arguments, with_epochs
+from e2e_segpose.commands._shared import add_run_arguments, counted, with_epochs
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -24,7 +24,7 @@ def run(args: argparse.Namespace) -> int:
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
     history = train_baseline(recipe, args.data, args.out, resume=args.resume, device=args.device, init=args.init)
     print(
-        f"trained {history[-1]['epoch']} epochs; final loss {history[-1]['loss']:.4f}; "
+        f"trained {counted(history[-1]['epoch'], 'epoch')}; final loss {history[-1]['loss']:.4f}; "
         f"checkpoint in {args.out}/checkpoint.pt"
     )
     return 0
