@@ -41,7 +41,7 @@ from e2e_segpose.metrics import (
 )
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.symmetry import canonical_pose
+from e2e_segpose.symmetry import canonical_poses
 
 __all__ = [
     "StrategyResults",
@@ -136,15 +136,10 @@ def oracle_truth(
     """``(obj_id, R, t)`` of ``sample``'s instances for the oracle: with ``canonical``, objects with a
     ``symmetry_axis`` in their canonical pose (the one their keypoint targets were made from)."""
     axes = {o.obj_id: o.symmetry_axis for o in objects} if canonical else {}
-    truth = []
-    for inst in sample.instances:
-        R = np.asarray(inst.R, dtype=np.float64).reshape(3, 3)
-        t = np.asarray(inst.t, dtype=np.float64).reshape(3)
-        if axes.get(inst.obj_id) is not None:
-            R_c, t_c = canonical_pose(R[None], t[None], axes[inst.obj_id])
-            R, t = R_c[0], t_c[0]
-        truth.append((inst.obj_id, R, t))
-    return truth
+    R = np.array([np.asarray(inst.R, dtype=np.float64).reshape(3, 3) for inst in sample.instances]).reshape(-1, 3, 3)
+    t = np.array([np.asarray(inst.t, dtype=np.float64).reshape(3) for inst in sample.instances]).reshape(-1, 3)
+    R, t = canonical_poses(R, t, [axes.get(inst.obj_id) for inst in sample.instances])
+    return [(inst.obj_id, R[i], t[i]) for i, inst in enumerate(sample.instances)]
 
 
 def evaluate(

@@ -16,11 +16,15 @@ Convention: a pose maps object to camera, ``x_cam = R @ X + t``; the axis is a u
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-__all__ = ["SymmetryAxis", "axis_rotation", "canonical_pose"]
+from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
+
+__all__ = ["SymmetryAxis", "canonical_pose", "canonical_poses"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,8 +47,10 @@ class SymmetryAxis:
                 f"SymmetryAxis: direction and origin must have 3 elements, got {direction.shape}, {origin.shape}"
             )
         norm = np.linalg.norm(direction)
-        if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(origin)):
+        if not np.isfinite(norm) or norm < 1e-9:
             raise ValueError(f"SymmetryAxis: direction must be a finite non-zero vector, got {direction.tolist()}")
+        if not np.all(np.isfinite(origin)):
+            raise ValueError(f"SymmetryAxis: origin must be finite, got {origin.tolist()}")
         object.__setattr__(self, "direction", direction / norm)
         object.__setattr__(self, "origin", origin)
 
@@ -56,15 +62,6 @@ class SymmetryAxis:
         u = np.array([0.0, 1.0, 0.0]) if abs(a[0]) > 0.9 else np.array([1.0, 0.0, 0.0])
         e = u - (u @ a) * a
         return e / np.linalg.norm(e)
-
-
-def axis_rotation(direction: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotations ``(..., 3, 3)`` by ``angle (...)`` radians about the unit ``direction (3,)`` (Rodrigues)."""
-    a = np.asarray(direction, dtype=np.float64)
-    angle = np.asarray(angle, dtype=np.float64)
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
 
 
 def canonical_pose(R: np.ndarray, t: np.ndarray, axis: SymmetryAxis) -> tuple[np.ndarray, np.ndarray]:
@@ -93,5 +90,27 @@ def canonical_pose(R: np.ndarray, t: np.ndarray, axis: SymmetryAxis) -> tuple[np
     off_axis = offset - (offset @ a)[:, None] * a
     phi = np.arctan2(np.cross(e, off_axis) @ a, off_axis @ e)
     phi = np.where(np.linalg.norm(off_axis, axis=1) > 1e-12, phi, 0.0)
-    S = axis_rotation(a, phi)  # (I, 3, 3)
+    S = axis_angle_to_rotation_matrix(torch.from_numpy(phi[:, None] * a)).numpy()  # (I, 3, 3)
     return R @ S, t + np.einsum("ijk,ik->ij", R, o - S @ o)
+
+
+def canonical_poses(
+    R: np.ndarray, t: np.ndarray, axes: Sequence[SymmetryAxis | None]
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`canonical_pose` of each instance whose object has a symmetry axis; the others unchanged.
+
+    Args:
+        R: ``(I, 3, 3)`` rotations.
+        t: ``(I, 3)`` translations, metres.
+        axes: per instance, its object's ``symmetry_axis`` (``None``: no continuous symmetry).
+
+    Returns:
+        ``R' (I, 3, 3)`` and ``t' (I, 3)`` (new arrays).
+    """
+    R, t = np.array(R, dtype=np.float64), np.array(t, dtype=np.float64)
+    if len(axes) != len(R):
+        raise ValueError(f"axes: expected one per instance ({len(R)}), got {len(axes)}")
+    for axis in {id(a): a for a in axes if a is not None}.values():  # one batched call per axis
+        rows = np.array([a is axis for a in axes])
+        R[rows], t[rows] = canonical_pose(R[rows], t[rows], axis)
+    return R, t

@@ -11,7 +11,7 @@ from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.targets import make_grid_targets
 from e2e_segpose.evaluate import oracle_truth
 from e2e_segpose.geometry import project, transform_points
-from e2e_segpose.symmetry import SymmetryAxis, axis_rotation, canonical_pose
+from e2e_segpose.symmetry import SymmetryAxis, canonical_pose, canonical_poses
 
 
 @pytest.fixture
@@ -27,14 +27,8 @@ def _poses(count: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _symmetric_equivalent(R, t, axis, angle):
-    S = axis_rotation(axis.direction, angle)
+    S = Rotation.from_rotvec(angle * axis.direction).as_matrix()
     return R @ S, t + R @ (axis.origin - S @ axis.origin)
-
-
-def test_axis_rotation_is_rodrigues():
-    direction = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
-    expected = Rotation.from_rotvec(0.8 * direction).as_matrix()
-    np.testing.assert_allclose(axis_rotation(direction, np.array(0.8)), expected, atol=1e-12)
 
 
 def test_canonical_pose_renders_the_same(axis):
@@ -78,10 +72,32 @@ def test_camera_on_the_axis_keeps_the_pose():
     np.testing.assert_allclose(t_c, t)
 
 
-@pytest.mark.parametrize("direction", [np.zeros(3), np.array([np.nan, 0.0, 1.0]), np.ones(2)])
-def test_bad_axis_is_refused(direction):
-    with pytest.raises(ValueError, match="SymmetryAxis"):
-        SymmetryAxis(direction=direction, origin=np.zeros(3))
+@pytest.mark.parametrize(
+    "direction, origin, match",
+    [
+        (np.zeros(3), np.zeros(3), "direction"),
+        (np.array([np.nan, 0.0, 1.0]), np.zeros(3), "direction"),
+        (np.ones(2), np.zeros(3), "3 elements"),
+        (np.ones(3), np.array([0.0, np.inf, 0.0]), "origin"),
+    ],
+)
+def test_bad_axis_is_refused(direction, origin, match):
+    with pytest.raises(ValueError, match=match):
+        SymmetryAxis(direction=direction, origin=origin)
+
+
+def test_canonical_poses_change_only_the_instances_with_an_axis(axis):
+    R, t = _poses(4)
+    other = SymmetryAxis(direction=np.array([0.0, 0.0, 1.0]), origin=np.zeros(3))
+    R_c, t_c = canonical_poses(R, t, [axis, None, other, axis])
+    for i, a in ((0, axis), (2, other), (3, axis)):
+        R_i, t_i = canonical_pose(R[i : i + 1], t[i : i + 1], a)
+        np.testing.assert_allclose(R_c[i], R_i[0])
+        np.testing.assert_allclose(t_c[i], t_i[0])
+    np.testing.assert_array_equal(R_c[1], R[1])
+    np.testing.assert_array_equal(t_c[1], t[1])
+    with pytest.raises(ValueError, match="axes"):
+        canonical_poses(R, t, [axis])
 
 
 def test_canonical_pose_checks_shapes(axis):

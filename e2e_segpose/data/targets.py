@@ -36,7 +36,7 @@ from e2e_segpose.data.sample import Sample
 from e2e_segpose.geometry import project, transform_points
 from e2e_segpose.model.output import KEYPOINT_SCALE
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.symmetry import canonical_pose
+from e2e_segpose.symmetry import canonical_poses
 
 __all__ = [
     "GridTargets",
@@ -135,10 +135,7 @@ def _project_keypoints(
     R = np.stack([np.asarray(inst.R, dtype=np.float64).reshape(3, 3) for inst in insts])  # (I, 3, 3)
     t = np.stack([np.asarray(inst.t, dtype=np.float64).reshape(3) for inst in insts])  # (I, 3)
     if canonical_symmetric:
-        for i, model in enumerate(models):
-            if model.symmetry_axis is not None:
-                R_i, t_i = canonical_pose(R[i : i + 1], t[i : i + 1], model.symmetry_axis)
-                R[i], t[i] = R_i[0], t_i[0]
+        R, t = canonical_poses(R, t, [model.symmetry_axis for model in models])
     keypoints = np.stack([model.keypoints for model in models])  # (I, N, 3)
     cam = transform_points(R, t, keypoints)
     behind = (cam[..., 2] <= 0).any(axis=1)
