@@ -13,6 +13,7 @@ errors are measured in the original image (its camera ``K``).
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 from collections.abc import Sequence
@@ -186,14 +187,17 @@ def evaluate(
     model = model.to(device).eval()
     keypoints_3d = torch.from_numpy(np.stack([o.keypoints for o in objects]))
     obj_ids = [o.obj_id for o in objects]
+    # the keypoint diagnostics depend on the output alone: gathered once, reported per threshold
+    diagnostics = KeypointDiagnostics(objects, input_size, configs[0].conf_threshold)
     evaluations = [
         Evaluation(
             objects=list(objects),
             strategies={name: StrategyResults() for name in names},
-            keypoints=KeypointDiagnostics(objects, input_size, config.conf_threshold),
+            keypoints=diagnostics if i == 0 else None,
         )
-        for config in configs
+        for i in range(len(configs))
     ]
+    oracle = "oracle" in names
     for sample in tqdm(samples, desc="evaluate", dynamic_ncols=True):
         small = resize_sample(sample, *input_size)
         inference = infer(model, image_to_tensor(small.image)[None], device)
@@ -210,11 +214,14 @@ def evaluate(
             configs=configs,
             obj_ids=obj_ids,
             single_instance=single_instance,
-            ground_truth=[oracle_truth(sample, objects, canonical_symmetric)],
+            ground_truth=[oracle_truth(sample, objects, canonical_symmetric)] if oracle else None,
             seed=seed,
         )
         for evaluation, estimates in zip(evaluations, scored):
             evaluation.add(sample, inference, targets, estimates)
+    for evaluation, config in zip(evaluations[1:], configs[1:]):
+        evaluation.keypoints = copy.copy(diagnostics)  # shares the gathered errors, not the threshold
+        evaluation.keypoints.conf_threshold = config.conf_threshold
     if evaluations[0].images == 0:
         raise ValueError("samples: no test image to evaluate")
     if not evaluations[0].strategies[names[0]].results:
