@@ -66,7 +66,8 @@ class ObjectModel:
         diameter: largest distance between two model points, metres.
         symmetric: whether the metrics treat the object as symmetric (ADD-S).
         symmetry_axis: the axis of a continuous rotational symmetry, if the object has one
-            (``None`` otherwise); training may then use canonical poses
+            (``None`` otherwise, and always ``None`` when ``symmetric`` is false); training may then
+            use canonical poses
             (:func:`e2e_segpose.symmetry.canonical_pose`).
     """
 
@@ -87,6 +88,8 @@ class ObjectModel:
                 raise ValueError(f"ObjectModel {self.name!r}: {name} must be an array (P, 3), got {got}")
         if not np.isfinite(self.diameter) or self.diameter <= 0:
             raise ValueError(f"ObjectModel {self.name!r}: diameter must be positive, got {self.diameter}")
+        if not self.symmetric and self.symmetry_axis is not None:  # an axis only means something if symmetric
+            object.__setattr__(self, "symmetry_axis", None)
 
     @property
     def num_keypoints(self) -> int:

@@ -50,11 +50,7 @@ def match_objects(
         )
     chosen = [by_id[rec.obj_id] for rec in records]
     if symmetric_ids is not None:
-        symmetric = set(symmetric_ids)
-        chosen = [
-            replace(o, symmetric=True) if o.obj_id in symmetric else replace(o, symmetric=False, symmetry_axis=None)
-            for o in chosen
-        ]
+        chosen = [replace(o, symmetric=o.obj_id in set(symmetric_ids)) for o in chosen]
     return chosen
 
 

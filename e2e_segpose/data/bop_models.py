@@ -103,7 +103,7 @@ def read_models(
                 name,
                 unit_scale=1.0 / MM_PER_M,
                 symmetric=symmetric,
-                symmetry_axis=axis if symmetric else None,
+                symmetry_axis=axis,
                 diameter=diameter_mm / MM_PER_M,
                 num_points=num_points,
             )
@@ -154,7 +154,7 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
         entry: dict[str, Any] = {"diameter": obj.diameter * MM_PER_M, "name": obj.name}
         entry.update({f"min_{a}": float(v) for a, v in zip("xyz", lo)})
         entry.update({f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)})
-        if obj.symmetric and obj.symmetry_axis is not None:
+        if obj.symmetry_axis is not None:
             axis = obj.symmetry_axis
             entry["symmetries_continuous"] = [
                 {"axis": axis.direction.tolist(), "offset": (axis.origin * MM_PER_M).tolist()}
