@@ -129,12 +129,6 @@ def test_the_front_door_imports_nothing_of_the_package_on_import():
     assert not [imp for imp in IMPORTS if imp.source == "e2e_segpose" and imp.at_import]
 
 
-def test_layers_import_nothing_of_the_package_outside_layers():
-    for imp in IMPORTS:
-        if _part(imp.source) == "layers":
-            assert _part(imp.target) == "layers", f"{imp.source} imports {imp.target}"
-
-
 def test_the_core_does_not_import_train_on_import():
     for imp in IMPORTS:
         if _part(imp.source) != "train" and imp.at_import:

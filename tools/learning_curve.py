@@ -42,13 +42,14 @@ from e2e_segpose.evaluate import evaluate, write_report
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.recipe import Recipe
 from e2e_segpose.train.baseline import (
+    epoch_loader,
     make_optimizer,
     paper_loss,
     prepare_model,
     training_class_weights,
     training_forward,
 )
-from e2e_segpose.train.dataset import TrainingSet, collate
+from e2e_segpose.train.dataset import TrainingSet
 from e2e_segpose.train.recipe import load_recipe
 
 STRATEGIES = ("NF", "HC", "B-10", "oracle")
@@ -141,15 +142,11 @@ def main() -> None:
         )
     steps = args.samples // batch_size
     recent_pos: list[float] = []
+    make_loader = epoch_loader(dataset, recipe)  # seeded per epoch, as segpose train
     start, step, epoch = time.time(), 0, 0
     with (out / "log.jsonl").open("a") as log, tqdm(total=steps, desc=out.name) as progress:
         while step < steps:
-            dataset.epoch = epoch
-            generator = torch.Generator().manual_seed(recipe.seed * 100_003 + epoch)
-            loader = torch.utils.data.DataLoader(
-                dataset, batch_size=batch_size, shuffle=True, drop_last=True, generator=generator, collate_fn=collate
-            )
-            for batch in loader:
+            for batch in make_loader(epoch):
                 for group in optimizer.param_groups:
                     group["lr"] = learning_rate(step, steps, recipe, args.schedule, args.warmup)
                 terms = criterion(training_forward(network, batch.images, recipe.optim), batch.cls, batch.kp2d)
@@ -162,7 +159,7 @@ def main() -> None:
                 step += 1
                 progress.update()
                 seen = step * batch_size
-                if seen in evals or (step == steps and seen not in evals):
+                if seen in evals:
                     row = {"samples": seen, "seconds": round(time.time() - start, 1)}
                     row.update(score(network, val, objects, recipe, out / f"eval_{seen}"))
                     row["train L_pos"] = sum(recent_pos) / len(recent_pos)
