@@ -73,7 +73,7 @@ _EXPORTS = {
 }
 """The public names and the modules that define them (imported on first access)."""
 
-__all__ = [
+__all__ = [  # literal, so that linters and IDEs read it; a test keeps it equal to _EXPORTS
     "Predictor",
     "load_trained",
     "estimate_poses",
