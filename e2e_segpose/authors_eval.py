@@ -5,11 +5,12 @@
 :func:`~e2e_segpose.data.resize.resize_sample`), the network once
 (:func:`~e2e_segpose.estimate.infer`), then their fusion: one instance per class, ``B-10`` with
 their thresholds (:class:`~e2e_segpose.fusion.types.FusionConfig` defaults) and RANSAC-EPnP
-(:func:`~e2e_segpose.estimate.score`). The estimates are scored as :mod:`e2e_segpose.evaluate`
-scores them (:class:`~e2e_segpose.evaluate.Evaluation`: matching, REP-5px, ADD-0.1d with the
-symmetric metrics for the paper's symmetric objects, keypoint diagnostics). On the first images
-it also runs the :class:`~e2e_segpose.self_check.SelfCheck` on the candidates the fusion
-selected, and stops there when the check fails; every image's poses become BOP'19 rows
+(:func:`~e2e_segpose.estimate.score`). It is :func:`e2e_segpose.evaluate.evaluate` with those
+settings, so the estimates are scored as every evaluation scores them
+(:class:`~e2e_segpose.evaluate.Evaluation`: matching, REP-5px, ADD-0.1d with the symmetric
+metrics for the paper's symmetric objects, keypoint diagnostics). On the first images it also
+runs the :class:`~e2e_segpose.self_check.SelfCheck` on the candidates the fusion selected, and
+stops there when the check fails; every image's poses become BOP'19 rows
 (:mod:`e2e_segpose.bop_results`) timed from the network's start to the end of its fusion.
 :func:`write_paper_table` sets the per-object results beside the paper's (Tables 1 and 3).
 """
@@ -17,24 +18,17 @@ selected, and stops there when the check fails; every image's poses become BOP'1
 from __future__ import annotations
 
 import csv
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
-from tqdm import tqdm
 
 from e2e_segpose.authors_data import AUTHORS_INPUT_SIZE, AuthorsDataset
-from e2e_segpose.bop_results import BopResult, image_results
-from e2e_segpose.data.resize import resize_sample
+from e2e_segpose.bop_results import BopResult
 from e2e_segpose.data.sample import Sample
-from e2e_segpose.data.targets import GridTargets, make_grid_targets
-from e2e_segpose.data.tensors import image_to_tensor
-from e2e_segpose.diagnostics import KeypointDiagnostics
-from e2e_segpose.estimate import infer, score
-from e2e_segpose.evaluate import Evaluation, StrategyResults
-from e2e_segpose.fusion.types import FusionConfig
+from e2e_segpose.evaluate import Evaluation, evaluate
+from e2e_segpose.fusion.types import Correspondences
 from e2e_segpose.metrics import ResultsTable, markdown_table, results_table
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.self_check import DEFAULT_SELF_CHECK_PX, SelfCheck
@@ -72,13 +66,6 @@ class SelfCheckFailed(Exception):
     def __init__(self, check: SelfCheck) -> None:
         super().__init__(check.report())
         self.check = check
-
-
-def _grid_targets(sample: Sample, objects: Sequence[ObjectModel]) -> GridTargets | None:
-    try:
-        return make_grid_targets(sample, objects)
-    except ValueError:  # e.g. an annotated instance behind the camera: no keypoint targets
-        return None
 
 
 def evaluate_authors(
@@ -119,46 +106,32 @@ def evaluate_authors(
         raise ValueError(f"check_images must be >= 1, got {check_images}")
     if len(samples) == 0:
         raise ValueError("samples: no test image to evaluate")
-    config = FusionConfig()
-    network = network.to(device).eval()
-    keypoints_3d = torch.from_numpy(np.stack([o.keypoints for o in objects]))
-    obj_ids = [o.obj_id for o in objects]
-    evaluation = Evaluation(
-        objects=list(objects),
-        strategies={AUTHORS_STRATEGY: StrategyResults()},
-        keypoints=KeypointDiagnostics(objects, input_size, config.conf_threshold),
-    )
     check = SelfCheck(objects, check_threshold_px)
     check_images = min(check_images, len(samples))
-    rows: list[BopResult] = []
-    for i, sample in enumerate(tqdm(samples, desc="evaluate", dynamic_ncols=True)):
-        small = resize_sample(sample, *input_size)
-        inference = infer(network, image_to_tensor(small.image)[None], device)
-        [estimates] = score(
-            inference.output,
-            keypoints_3d,
-            small.K,
-            input_size,
-            [AUTHORS_STRATEGY],
-            configs=[config],
-            obj_ids=obj_ids,
-            single_instance=True,
-            seed=seed,
-        )
-        evaluation.add(sample, inference, _grid_targets(small, objects), estimates)
-        if i < check_images:
-            [selections] = estimates.selections[AUTHORS_STRATEGY]
-            check.add(selections, small)
-            if i + 1 == check_images:
-                if on_check is not None:
-                    on_check(check)
-                if stop_on_failure and not check.passed:
-                    raise SelfCheckFailed(check)
-        seconds = inference.network_ms / 1000.0 + estimates.detection_seconds + estimates.seconds[AUTHORS_STRATEGY]
-        [poses] = estimates.poses[AUTHORS_STRATEGY]
-        rows += image_results(sample.scene_id, sample.im_id, poses, seconds)
-    if not evaluation.strategies[AUTHORS_STRATEGY].results:
-        raise ValueError("the test images hold no instance of the network's objects: is --data the right dataset?")
+
+    def on_image(index: int, resized: Sample, selections: Mapping[str, Sequence[Correspondences]]) -> None:
+        if index >= check_images:
+            return
+        check.add(selections[AUTHORS_STRATEGY], resized)
+        if index + 1 == check_images:
+            if on_check is not None:
+                on_check(check)
+            if stop_on_failure and not check.passed:
+                raise SelfCheckFailed(check)
+
+    [evaluation] = evaluate(
+        network,
+        samples,
+        objects,
+        input_size=input_size,
+        strategies=[AUTHORS_STRATEGY],
+        device=device,
+        seed=seed,
+        single_instance=True,
+        bop_rows=True,
+        on_image=on_image,
+    )
+    rows = evaluation.bop_rows[AUTHORS_STRATEGY]
     return AuthorsRun(evaluation, check, rows)
 
 

@@ -188,35 +188,41 @@ def score(
             estimates = Estimates(*detected[config.detection], selections={}, poses={}, seconds={})
             for strategy, name in zip(parsed, names):
                 tic = time.perf_counter()
-                per_image = [
-                    _image_poses(strategy, insts, kp3d, cameras[b], ids, gt_2d[b], seed, config)
+                selections = [
+                    image_correspondences(insts, kp3d, strategy, ids, ground_truth_2d=gt_2d[b], config=config)
                     for b, insts in enumerate(estimates.instances)
                 ]
+                posed = [
+                    ransac_poses(corrs, cameras[b], seed=seed, config=config) for b, corrs in enumerate(selections)
+                ]
+                if strategy.kind == "wpnp":
+                    estimates.poses[name] = _refined(posed, kp3d, cameras)
+                else:
+                    estimates.poses[name] = [[estimate for estimate, _ in image] for image in posed]
                 estimates.seconds[name] = time.perf_counter() - tic
-                estimates.selections[name] = [corrs for corrs, _ in per_image]
-                estimates.poses[name] = [poses for _, poses in per_image]
+                estimates.selections[name] = selections
             results.append(estimates)
     return results
 
 
-def _image_poses(
-    strategy: Strategy,
-    instances: Sequence[InstanceCells],
-    keypoints_3d: torch.Tensor,
-    camera_K: torch.Tensor,
-    obj_ids: Sequence[int],
-    ground_truth_2d: Sequence[tuple[int, torch.Tensor]] | None,
-    seed: int,
-    config: FusionConfig,
-) -> tuple[list[Correspondences], list[PoseEstimate]]:
-    """One strategy on one image's instances: its correspondences and its poses."""
-    corrs = image_correspondences(
-        instances, keypoints_3d, strategy, obj_ids, ground_truth_2d=ground_truth_2d, config=config
-    )
-    posed = ransac_poses(corrs, camera_K, seed=seed, config=config)
-    if strategy.kind == "wpnp":
-        return corrs, refine_estimates([(estimate, corr.instance) for estimate, corr in posed], keypoints_3d, camera_K)
-    return corrs, [estimate for estimate, _ in posed]
+def _refined(
+    posed: Sequence[Sequence[tuple[PoseEstimate, Correspondences]]], keypoints_3d: torch.Tensor, cameras: torch.Tensor
+) -> list[list[PoseEstimate]]:
+    """The ``wpnp`` refinement of every image's RANSAC poses, all images in one batched call.
+
+    Args:
+        posed: per image, its RANSAC-EPnP estimates with the correspondences they came from.
+        keypoints_3d: ``(K, N, 3)`` float64 class keypoints, metres.
+        cameras: ``(B, 3, 3)`` float64 intrinsics, one per image.
+
+    Returns:
+        Per image, its estimates refined (:func:`e2e_segpose.wpnp.refine_estimates`).
+    """
+    flat = [(estimate, corr.instance) for image in posed for estimate, corr in image]
+    counts = [len(image) for image in posed]
+    image_of = torch.repeat_interleave(torch.arange(len(posed)), torch.tensor(counts, dtype=torch.long))
+    refined = iter(refine_estimates(flat, keypoints_3d, cameras[image_of]))
+    return [[next(refined) for _ in range(count)] for count in counts]
 
 
 def estimate_poses(

@@ -1,9 +1,10 @@
 """Model x dataset -> per-object REP-5px / ADD-0.1d tables for each fusion strategy, and timings.
 
-For every test image: resize it to the network input, run the network once (timed,
-:func:`e2e_segpose.estimate.infer`), then score its output (:func:`e2e_segpose.estimate.score`):
-detect the instances once per fusion setting (timed) and run each strategy on them (each timed
-apart). Several settings (e.g. two keypoint-confidence thresholds) are scored on the same
+For every batch of test images (``batch_size``, default 1): resize them to the network input,
+run the network once (timed, :func:`e2e_segpose.estimate.infer`), then score its output
+(:func:`e2e_segpose.estimate.score`): detect the instances once per fusion setting (timed) and
+run each strategy on them (each timed apart; a batch's times are shared equally by its images).
+Several settings (e.g. two keypoint-confidence thresholds) are scored on the same
 network output. Estimates are matched to the ground-truth instances of the same object
 greedily, each ground-truth instance (in annotation order) taking the unused estimate with the
 lowest ADD (ADD-S for symmetric objects); a ground-truth instance left without an estimate
@@ -20,7 +21,7 @@ from __future__ import annotations
 import copy
 import csv
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from e2e_segpose.data.targets import GridTargets, make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.diagnostics import KeypointDiagnostics, write_keypoint_table
 from e2e_segpose.estimate import Estimates, Inference, infer, score
-from e2e_segpose.fusion.types import FusionConfig, PoseEstimate, parse_strategy
+from e2e_segpose.fusion.types import Correspondences, FusionConfig, PoseEstimate, parse_strategy
 from e2e_segpose.metrics import (
     InstanceResult,
     evaluate_instance,
@@ -58,10 +59,14 @@ __all__ = [
     "write_report",
     "write_bop_files",
     "DEFAULT_STRATEGIES",
+    "ImageHook",
 ]
 
 DEFAULT_STRATEGIES = ("NF", "HC", "B-10", "oracle")
 """The paper's Table 4 strategies."""
+
+ImageHook = Callable[[int, Sample, Mapping[str, Sequence[Correspondences]]], None]
+"""``on_image(index, resized_sample, correspondences_by_strategy)`` of :func:`evaluate`."""
 
 
 @dataclass
@@ -100,24 +105,32 @@ class Evaluation:
         objects = len(next(iter(self.strategies.values())).results) if self.strategies else 0
         return 1000.0 * self.detection_seconds / max(objects, 1)
 
-    def add(self, sample: Sample, inference: Inference, targets: GridTargets | None, estimates: Estimates) -> None:
-        """Add one test image: its network output, grid targets (None: none could be made) and
-        the scored estimates of this evaluation's setting."""
-        self.network_ms.append(inference.network_ms)
+    def add(
+        self,
+        samples: Sequence[Sample],
+        inference: Inference,
+        targets: Sequence[GridTargets | None],
+        estimates: Estimates,
+    ) -> None:
+        """Add a batch of test images: their network output, grid targets (None: none could be
+        made) and the scored estimates of this evaluation's setting. The batch's network,
+        detection and strategy times are shared equally by its images."""
+        n = len(samples)
+        self.network_ms += [inference.network_ms / n] * n
         if self.keypoints is not None:
-            if targets is None:
-                self.keypoints.skipped += 1
-            else:
-                self.keypoints.add(inference.output, [targets])
+            made = [b for b, target in enumerate(targets) if target is not None]
+            self.keypoints.skipped += n - len(made)
+            if made:
+                self.keypoints.add(inference.output.images(made), [targets[b] for b in made])
         self.detection_seconds += estimates.detection_seconds
         for name, scores in self.strategies.items():
             scores.fusion_seconds += estimates.seconds[name]
-            [poses] = estimates.poses[name]
-            scores.results.extend(match_estimates(sample, poses, self.objects))
-            if self.bop_rows is not None:
-                seconds = inference.network_ms / 1000.0 + estimates.detection_seconds + estimates.seconds[name]
-                self.bop_rows[name] += image_results(sample.scene_id, sample.im_id, poses, seconds)
-        self.images += 1
+            seconds = (inference.network_ms / 1000.0 + estimates.detection_seconds + estimates.seconds[name]) / n
+            for sample, poses in zip(samples, estimates.poses[name]):
+                scores.results.extend(match_estimates(sample, poses, self.objects))
+                if self.bop_rows is not None:
+                    self.bop_rows[name] += image_results(sample.scene_id, sample.im_id, poses, seconds)
+        self.images += n
 
 
 def match_estimates(
@@ -145,6 +158,14 @@ def match_estimates(
     return results
 
 
+def _grid_targets(sample: Sample, objects: Sequence[ObjectModel], canonical_symmetric: bool) -> GridTargets | None:
+    """The keypoint targets of ``sample`` (resized to the input), or None where none can be made."""
+    try:
+        return make_grid_targets(sample, objects, canonical_symmetric=canonical_symmetric)
+    except ValueError:  # e.g. an annotated instance behind the camera: no keypoint targets
+        return None
+
+
 def oracle_truth(
     sample: Sample, objects: Sequence[ObjectModel], canonical: bool
 ) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -170,6 +191,8 @@ def evaluate(
     single_instance: bool = False,
     canonical_symmetric: bool = False,
     bop_rows: bool = False,
+    batch_size: int = 1,
+    on_image: ImageHook | None = None,
 ) -> list[Evaluation]:
     """Run ``model`` once on every sample and score each fusion strategy under each setting.
 
@@ -188,9 +211,20 @@ def evaluate(
             ``[data] canonical_symmetric``): the keypoint diagnostics and the oracle compare with
             those. The pose metrics do not depend on it (ADD-S and symmetric REP).
         bop_rows: also keep every estimate as a BOP'19 row (:attr:`Evaluation.bop_rows`).
+        batch_size: images per network pass; the instances of a batch are scored together (the
+            ``wpnp`` refinement of all of them in one call), and the batch's times are shared
+            by its images. The estimates do not depend on it (up to the network's rounding).
+        on_image: called after each image is scored, in order, with its index, the image
+            resized to the input (its camera scaled) and, for the first setting, each
+            strategy's correspondences of that image; an exception raised there stops the
+            evaluation.
 
     Returns:
         One :class:`Evaluation` per config, in order.
+
+    Raises:
+        ValueError: no or repeated strategies, no config, ``batch_size < 1``, no test image, or
+            no instance of ``objects`` in them.
     """
     names = [str(parse_strategy(s)) for s in strategies]
     if not names:
@@ -199,6 +233,8 @@ def evaluate(
         raise ValueError(f"strategies: duplicates in {list(strategies)}")
     if not configs:
         raise ValueError("configs: give at least one FusionConfig")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     device = torch.device(device)
     model = model.to(device).eval()
     keypoints_3d = torch.from_numpy(np.stack([o.keypoints for o in objects]))
@@ -215,27 +251,31 @@ def evaluate(
         for i in range(len(configs))
     ]
     oracle = "oracle" in names
-    for sample in tqdm(samples, desc="evaluate", dynamic_ncols=True):
-        small = resize_sample(sample, *input_size)
-        inference = infer(model, image_to_tensor(small.image)[None], device)
-        try:
-            targets = make_grid_targets(small, objects, canonical_symmetric=canonical_symmetric)
-        except ValueError:  # e.g. an annotated instance behind the camera: no keypoint targets
-            targets = None
+    progress = tqdm(total=len(samples), desc="evaluate", dynamic_ncols=True)
+    for first in range(0, len(samples), batch_size):
+        batch = [samples[i] for i in range(first, min(first + batch_size, len(samples)))]
+        small = [resize_sample(sample, *input_size) for sample in batch]
+        inference = infer(model, torch.stack([image_to_tensor(s.image) for s in small]), device)
         scored = score(
             inference.output,
             keypoints_3d,
-            small.K,
+            np.stack([s.K for s in small]),
             input_size,
             names,
             configs=configs,
             obj_ids=obj_ids,
             single_instance=single_instance,
-            ground_truth=[oracle_truth(sample, objects, canonical_symmetric)] if oracle else None,
+            ground_truth=[oracle_truth(sample, objects, canonical_symmetric) for sample in batch] if oracle else None,
             seed=seed,
         )
+        targets = [_grid_targets(s, objects, canonical_symmetric) for s in small]
         for evaluation, estimates in zip(evaluations, scored):
-            evaluation.add(sample, inference, targets, estimates)
+            evaluation.add(batch, inference, targets, estimates)
+        if on_image is not None:
+            for b, resized in enumerate(small):
+                on_image(first + b, resized, {name: scored[0].selections[name][b] for name in names})
+        progress.update(len(batch))
+    progress.close()
     for evaluation, config in zip(evaluations[1:], configs[1:]):
         evaluation.keypoints = copy.copy(diagnostics)  # shares the gathered errors, not the threshold
         evaluation.keypoints.conf_threshold = config.conf_threshold
@@ -244,7 +284,7 @@ def evaluate(
     if not evaluations[0].strategies[names[0]].results:
         raise ValueError(
             "the test images hold no instance of the network's objects: "
-            "do the dataset's objects match the checkpoint's?"
+            "do the dataset's objects match the network's (is --data the right dataset)?"
         )
     return evaluations
 

@@ -109,16 +109,18 @@ def refine_poses(
     K: torch.Tensor,
     *,
     max_iters: int = 50,
+    dtype: torch.dtype = torch.float64,
 ) -> PnPResult:
     """Weighted PnP over all candidates of each instance, from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
 
     ``K`` is ``(3, 3)`` or ``(I, 3, 3)`` (instances of several images may be refined together).
     The candidates are merged per keypoint (:func:`merged_candidates`), so the result's pose,
     ``converged`` flag and gradients are those of the problem over all candidates, while its
-    ``cost`` and ``covariance`` are those of the ``N``-point merged problem. Runs in float64;
-    differentiable w.r.t. the instances' keypoints and confidences (implicit gradients).
+    ``cost`` and ``covariance`` are those of the ``N``-point merged problem. Runs in ``dtype``
+    (float64 for training, where the implicit gradients need the exact optimum; float32 is
+    enough for inference, see :func:`refine_estimates`); differentiable w.r.t. the instances'
+    keypoints and confidences (implicit gradients).
     """
-    dtype = torch.float64
     x3d, x2d, weight = merged_candidates(instances, keypoints_3d, dtype)
     device = x3d.device
     return weighted_pnp(
@@ -140,6 +142,11 @@ def refine_estimates(
 
     Returns:
         The estimates with refined poses where the weighted PnP converged.
+
+    The solve runs in float32 (step tolerance ``1e-5`` of the pose's scale,
+    :func:`e2e_segpose.layers.default_tol`): about half the time of float64, with
+    translations within a micrometre of the float64 optimum on the fusion benchmark's scene
+    (``tests/test_wpnp.py`` checks the agreement).
     """
     if not estimates:
         return []
@@ -148,8 +155,8 @@ def refine_estimates(
     R0 = torch.from_numpy(np.stack([e.R for e, _ in estimates]))
     t0 = torch.from_numpy(np.stack([e.t for e, _ in estimates]))
     with torch.no_grad():
-        result = refine_poses(instances, kp3d, R0, t0, K)
-    R, t = result.R.cpu().numpy(), result.t.cpu().numpy()
+        result = refine_poses(instances, kp3d, R0, t0, K, dtype=torch.float32)
+    R, t = result.R.cpu().double().numpy(), result.t.cpu().double().numpy()
     refined = []
     for i, ((estimate, inst), converged) in enumerate(zip(estimates, result.converged.tolist())):
         if converged:

@@ -129,3 +129,42 @@ def test_bop_rows_are_each_strategys_estimates_timed_per_image(tiny_root, tmp_pa
     assert write_bop_files(alone, tmp_path / "one_tiny-test.csv") == [tmp_path / "one_tiny-test.csv"]
     with pytest.raises(ValueError, match="bop_rows=True"):
         write_bop_files(Evaluation(objects, {}), tmp_path / "none_tiny-test.csv")
+
+
+def test_batches_of_images_score_as_one_image_at_a_time(tiny_root):
+    """One network pass per batch; the tables, keypoint diagnostics and hook calls of batch size 1."""
+    dataset = BopDataset(tiny_root, "train")
+    objects, samples = dataset.objects, [dataset[i] for i in range(3)]
+    model = _seeing_model(len(objects))
+    calls, seen = [], {1: [], 2: []}
+    model.register_forward_hook(lambda _m, inputs, _o: calls.append(len(inputs[0])))
+    strategies, config = ["B-10", "wpnp", "oracle"], [FusionConfig(class_threshold=0.0)]
+    runs = {
+        size: evaluate(
+            model,
+            samples,
+            objects,
+            input_size=(128, 96),
+            strategies=strategies,
+            configs=config,
+            batch_size=size,
+            on_image=lambda i, small, selections, size=size: seen[size].append(
+                (i, small.image.shape, {name: len(c) for name, c in selections.items()})
+            ),
+        )[0]
+        for size in (1, 2)
+    }
+    assert calls == [1, 1, 1, 2, 1]
+    assert seen[1] == seen[2] and [i for i, *_ in seen[2]] == [0, 1, 2] and seen[2][0][1] == (96, 128, 3)
+    one, two = runs[1], runs[2]
+    assert two.images == 3 and len(two.network_ms) == 3 and two.network_ms[0] == two.network_ms[1]
+    assert sum(r.detected for r in two.strategies["B-10"].results) > 0
+    for name in strategies:
+        a, b = one.strategies[name].results, two.strategies[name].results
+        assert [r.detected for r in a] == [r.detected for r in b], name
+        errors = [(r.add_m, r.rep_px) for r in a if r.detected], [(r.add_m, r.rep_px) for r in b if r.detected]
+        np.testing.assert_allclose(errors[1], errors[0], rtol=1e-4, atol=1e-6)
+    for row_one, row_two in zip(one.keypoints.rows(), two.keypoints.rows(), strict=True):
+        assert row_two["cells"] == row_one["cells"] and row_two["kp err px"] == pytest.approx(row_one["kp err px"], 1e-4)
+    with pytest.raises(ValueError, match="batch_size"):
+        evaluate(model, samples, objects, input_size=(128, 96), batch_size=0)

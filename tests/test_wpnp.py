@@ -112,3 +112,37 @@ def test_merging_the_candidates_changes_neither_the_pose_nor_its_gradients():
     for a, b in zip(*grads):
         assert a.abs().sum() > 0
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9 * b.abs().max().item())
+
+
+def test_inference_refinement_in_float32_agrees_with_the_float64_optimum():
+    scene, *_ = one_object_scene(np.random.default_rng(7))
+    noisy = np.zeros((scene.s_h, scene.s_w), dtype=bool)
+    noisy[::2] = True
+    scene.corrupt(noisy, error_px=3.0, conf_logit=-1.0)
+    [[inst]] = detect_instances(scene.output(), IMAGE_SIZE)
+    [[start]] = estimate_poses(scene.output(), BOX[None], CAMERA, IMAGE_SIZE, "B-10")
+    kp3d, K = torch.from_numpy(BOX[None]), torch.from_numpy(CAMERA)
+    [refined] = refine_estimates([(start, inst)], kp3d, K)
+    exact = refine_poses([inst], [kp3d[0]], torch.from_numpy(start.R)[None], torch.from_numpy(start.t)[None], K)
+    assert exact.converged.all() and refined.R.dtype == np.float64
+    assert np.abs(refined.t - exact.t[0].numpy()).max() < 1e-5  # metres, at about 1 m
+    assert np.abs(refined.R - exact.R[0].numpy()).max() < 1e-5
+    assert np.abs(refined.t - start.t).max() > 1e-4  # it did move from the start
+
+
+def test_the_instances_of_a_batch_of_images_are_refined_in_one_call(monkeypatch):
+    """``wpnp`` on two images in one ``score`` call: one weighted PnP, the poses of two calls apart."""
+    import e2e_segpose.estimate as estimate
+
+    scenes = [one_object_scene(np.random.default_rng(seed))[0].output() for seed in (8, 9)]
+    batch = type(scenes[0])(*(torch.cat(parts) for parts in zip(*(vars(o).values() for o in scenes))))
+    cameras = np.stack([CAMERA, CAMERA * np.array([[1.1], [1.1], [1.0]])])  # a different camera per image
+    apart = [estimate_poses(output, BOX[None], K, IMAGE_SIZE, "wpnp")[0] for output, K in zip(scenes, cameras)]
+    calls = []
+    refine = estimate.refine_estimates
+    monkeypatch.setattr(estimate, "refine_estimates", lambda *a, **k: calls.append(len(a[0])) or refine(*a, **k))
+    together = estimate_poses(batch, BOX[None], cameras, IMAGE_SIZE, "wpnp")
+    assert calls == [2]
+    for [alone], [joint] in zip(apart, together):
+        np.testing.assert_allclose(joint.t, alone.t, atol=1e-6)
+        np.testing.assert_allclose(joint.R, alone.R, atol=1e-6)

@@ -38,6 +38,16 @@ def add_device_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_batch_size_argument(parser: argparse.ArgumentParser) -> None:
+    """``--batch-size``: test images per network pass in evaluation (:func:`e2e_segpose.evaluate.evaluate`)."""
+    parser.add_argument(
+        "--batch-size",
+        type=positive_int,
+        default=8,
+        help="test images per network pass; their instances are scored together (default: 8)",
+    )
+
+
 def with_epochs(recipe, epochs: int | None):
     """``recipe`` with ``[optim] epochs`` replaced when ``epochs`` is given."""
     return recipe if epochs is None else replace(recipe, optim=replace(recipe.optim, epochs=epochs))

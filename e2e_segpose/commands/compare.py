@@ -15,6 +15,7 @@ import sys
 
 from e2e_segpose.commands._shared import (
     STRATEGY_HELP,
+    add_batch_size_argument,
     add_device_argument,
     existing_dir,
     out_dir,
@@ -53,6 +54,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="keypoint-confidence threshold of the fusion (authors: 0.5)",
     )
     add_device_argument(parser)
+    add_batch_size_argument(parser)
     parser.set_defaults(func=run, resumable=True)
 
 
@@ -97,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
             device=device,
             configs=[FusionConfig(conf_threshold=args.conf_threshold)],
             canonical_symmetric=trained.recipe.data.canonical_symmetric,
+            batch_size=args.batch_size,
         )
         summary = write_report(evaluation, out / f"eval_{label}")
         rows += [dict(model=label, **row) for row in summary["strategies"]]

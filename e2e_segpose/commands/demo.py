@@ -17,6 +17,7 @@ import argparse
 
 from e2e_segpose.commands._shared import (
     STRATEGY_HELP,
+    add_batch_size_argument,
     add_device_argument,
     existing_file,
     non_negative_int,
@@ -73,6 +74,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="use this checkpoint of the same recipe instead of training (make demo passes the shipped one)",
     )
     add_device_argument(parser)
+    add_batch_size_argument(parser)
     parser.set_defaults(func=run, resumable=True)
 
 
@@ -130,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
         device=device,
         configs=[FusionConfig(), FusionConfig(conf_threshold=args.relaxed_conf)],
         canonical_symmetric=trained.recipe.data.canonical_symmetric,
+        batch_size=args.batch_size,
     )
     summary = write_report(authors, report)
     write_report(relaxed, report / "relaxed")

@@ -7,6 +7,7 @@ import argparse
 
 from e2e_segpose.commands._shared import (
     STRATEGY_HELP,
+    add_batch_size_argument,
     add_device_argument,
     bop_csv,
     existing_dir,
@@ -43,6 +44,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--single-instance", action="store_true", help="one instance per class (the authors' fusion)")
     parser.add_argument("--max-images", type=positive_int, default=None, help="evaluate only the first N images")
     add_device_argument(parser)
+    add_batch_size_argument(parser)
     parser.add_argument("--seed", type=non_negative_int, default=0, help="RANSAC seed")
     parser.add_argument(
         "--conf-threshold",
@@ -78,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         single_instance=args.single_instance,
         configs=[FusionConfig(conf_threshold=args.conf_threshold)],
         canonical_symmetric=trained.recipe.data.canonical_symmetric,
+        batch_size=args.batch_size,
         bop_rows=args.bop_csv is not None,
     )
     summary = write_report(evaluation, args.out)

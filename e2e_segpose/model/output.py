@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -41,6 +42,11 @@ class SegPoseOutput:
     def grid_size(self) -> tuple[int, int]:
         """``(S_h, S_w)``."""
         return int(self.seg_logits.shape[-2]), int(self.seg_logits.shape[-1])
+
+    def images(self, indices: Sequence[int]) -> "SegPoseOutput":
+        """The outputs of the images ``indices`` of the batch, in that order."""
+        rows = torch.as_tensor(list(indices), dtype=torch.long, device=self.seg_logits.device)
+        return SegPoseOutput(*(t.index_select(0, rows) for t in (self.seg_logits, self.kp_offsets, self.conf_logits)))
 
     def float(self) -> "SegPoseOutput":
         """The same outputs as float32 tensors (e.g. after a bfloat16 autocast forward pass)."""

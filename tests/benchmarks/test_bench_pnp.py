@@ -27,12 +27,13 @@ the baseline always spends and the layer spends until each problem has converged
 - ``native-epnp-start``: ``weighted_pnp`` with its own weighted EPnP start;
 - ``epnp``: that start alone, ``extra_info["share_of_solve"]`` its share of ``native-epnp-start``.
 
-Group ``wpnp-5-objects`` (issue 11, goal 1) times the inference strategies on one image of five
-objects (the 76 x 76 grid of ``tests/benchmarks/test_bench_fusion.py``, 10 % of each object's
-cells corrupted): ``detection`` (the instances, shared by the strategies), ``B-10`` and ``wpnp``
-through ``estimate_poses``; ``wpnp``'s ``extra_info["ratio_to_b10"]`` is its strategy time over
-B-10's, detection subtracted from both. ``wpnp-refine-8-images`` is the refinement alone of the
-B-10 poses of 8 such images in one call (``refine_estimates``, 40 instances).
+Groups ``wpnp-5-objects-1-images`` and ``-8-images`` (issue 11, goal 1) time the inference
+strategies on a batch of one and of eight images of five objects each (the 76 x 76 grid of
+``tests/benchmarks/test_bench_fusion.py``, 10 % of each object's cells corrupted), as
+``segpose eval --batch-size`` scores them: ``detection`` (the instances, shared by the
+strategies), ``B-10`` and ``wpnp`` through ``estimate_poses`` (``wpnp`` refines all the batch's
+instances in one call); ``wpnp``'s ``extra_info["ratio_to_b10"]`` is its strategy time over
+B-10's, detection subtracted from both.
 
 The comparison is per CPU core: torch runs with one thread during these benchmarks (restored
 afterwards), as the OpenCV loop uses one core; set ``SEGPOSE_BENCH_THREADS`` to change it.
@@ -58,7 +59,6 @@ from e2e_segpose.layers.camera import project_points
 from e2e_segpose.layers.epnp import weighted_epnp
 from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
 from e2e_segpose.layers.synthetic import random_pnp_problems
-from e2e_segpose.wpnp import refine_estimates
 
 from synthetic_outputs import BOX, CAMERA, GRID, IMAGE_SIZE
 
@@ -240,28 +240,26 @@ def strategy_scene():
     return output, kp3d
 
 
-@pytest.mark.parametrize("strategy", ["detection", "B-10", "wpnp", "wpnp-refine-8-images"])
-def test_bench_wpnp_against_b10_per_object(benchmark, strategy_scene, strategy):
+IMAGES_PER_BATCH = 8
+
+
+@pytest.mark.parametrize("images", [1, IMAGES_PER_BATCH], ids=["1-image", f"{IMAGES_PER_BATCH}-images"])
+@pytest.mark.parametrize("strategy", ["detection", "B-10", "wpnp"])
+def test_bench_wpnp_against_b10_per_object(benchmark, strategy_scene, strategy, images):
     output, kp3d = strategy_scene
-    benchmark.group = "wpnp-5-objects"
-    objects = len(STRATEGY_OBJECTS)
+    benchmark.group = f"wpnp-5-objects-{images}-images"
+    batch = type(output)(*(t.expand(images, *t.shape[1:]).contiguous() for t in vars(output).values()))
+    cameras = np.broadcast_to(CAMERA, (images, 3, 3)).copy()
     with torch.no_grad():
         if strategy == "detection":
-            found = benchmark.pedantic(detect_instances, (output, IMAGE_SIZE), rounds=20, warmup_rounds=2)
-        elif strategy == "wpnp-refine-8-images":
-            [instances] = detect_instances(output, IMAGE_SIZE)
-            [starts] = estimate_poses(output, kp3d, CAMERA, IMAGE_SIZE, "B-10")
-            by_class = {start.obj_id: start for start in starts}
-            estimates = [(by_class[inst.class_index], inst) for inst in instances] * 8
-            args = (estimates, torch.from_numpy(kp3d), torch.from_numpy(CAMERA).expand(len(estimates), 3, 3))
-            found = [benchmark.pedantic(refine_estimates, args, rounds=10, warmup_rounds=1)[:objects]]
-            objects = len(estimates)
+            found = benchmark.pedantic(detect_instances, (batch, IMAGE_SIZE), rounds=20, warmup_rounds=2)
         else:
-            args = (output, kp3d, CAMERA, IMAGE_SIZE, strategy)
+            args = (batch, kp3d, cameras, IMAGE_SIZE, strategy)
             found = benchmark.pedantic(estimate_poses, args, rounds=20, warmup_rounds=2)
-    assert len(found[0]) == len(STRATEGY_OBJECTS)
-    _minimum[strategy] = benchmark.stats.stats.min
-    benchmark.extra_info["ms_per_object"] = 1e3 * _minimum[strategy] / objects
+    assert [len(image) for image in found] == [len(STRATEGY_OBJECTS)] * images
+    key = (strategy, images)
+    _minimum[key] = benchmark.stats.stats.min
+    benchmark.extra_info["ms_per_object"] = 1e3 * _minimum[key] / (images * len(STRATEGY_OBJECTS))
     if strategy == "wpnp":
-        ratio = (_minimum["wpnp"] - _minimum["detection"]) / (_minimum["B-10"] - _minimum["detection"])
-        benchmark.extra_info["ratio_to_b10"] = ratio
+        detection = _minimum[("detection", images)]
+        benchmark.extra_info["ratio_to_b10"] = (_minimum[key] - detection) / (_minimum[("B-10", images)] - detection)
