@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from e2e_segpose.commands._shared import camera, counted, existing_dir, non_negative_int, out_dir, positive_int
 
@@ -54,7 +55,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="ROOT/SPLIT",
         help="instead of rendering, cut the annotated objects out of this BOP split's images and paste 3 to 8 "
-        "onto each background (the paper's LM-O training data: ROOT/SPLIT = data/lm/test)",
+        "onto each background (the paper's LM-O training data: ROOT/SPLIT = data/lm/test; see --paste-unit)",
     )
     p.add_argument(
         "--obj-ids",
@@ -63,8 +64,57 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="ID,ID,...",
         help="with --paste-from: the objects to paste (default: those of OUT/models if present, else all)",
     )
+    p.add_argument(
+        "--paste-unit",
+        choices=("object", "foreground"),
+        default=None,
+        help="with --paste-from: paste objects one by one (default), or the whole foreground of one source image, "
+        "all its instances as they occlude each other (the paper's YCB-Video data: ROOT/SPLIT = data/ycbv/train_synt)",
+    )
+    p.add_argument(
+        "--scale",
+        type=scale_range,
+        default=None,
+        metavar="LO,HI",
+        help="with --paste-from: range of the pasted objects' image scale (default 0.8,1.25; foregrounds: 1,1 only)",
+    )
+    p.add_argument(
+        "--max-angle",
+        type=angle_bound,
+        default=None,
+        metavar="DEG",
+        help="with --paste-from: in-plane rotations uniform in [-DEG, DEG] (default 180; 0: none)",
+    )
+    p.add_argument(
+        "--no-pan",
+        action="store_true",
+        help="with --paste-unit foreground: keep the foreground where it is (default: its centre moves to a random "
+        "pixel, by turning the camera)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run, resumable=True)
+
+
+def scale_range(text: str) -> tuple[float, float]:
+    """``LO,HI`` with ``0 < LO <= HI``, both finite."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI (two comma-separated numbers), got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise argparse.ArgumentTypeError(f"need finite 0 < LO <= HI, got {text!r}")
+    return lo, hi
+
+
+def angle_bound(text: str) -> float:
+    """A number of degrees in ``[0, 180]``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of degrees, got {text!r}") from None
+    if not 0 <= value <= 180:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must lie in [0, 180] degrees, got {text!r}")
+    return value
 
 
 def add_rotations_argument(parser: argparse.ArgumentParser, default: str) -> None:
@@ -85,8 +135,16 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--min-objects {args.min_objects} is more than --max-objects {args.max_objects}")
     if args.paste_from is not None:
         return run_paste(args)
-    if args.obj_ids is not None:
-        raise ValueError("--obj-ids needs --paste-from")
+    paste_only = {
+        "--obj-ids": args.obj_ids is not None,
+        "--paste-unit": args.paste_unit is not None,
+        "--scale": args.scale is not None,
+        "--max-angle": args.max_angle is not None,
+        "--no-pan": args.no_pan,
+    }
+    given = [flag for flag, value in paste_only.items() if value]
+    if given:
+        raise ValueError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} --paste-from")
     split = args.split or ("test" if args.heldout else "train")
     occlusion = args.occlusion or ("heavy" if args.heldout else "normal")
     result = generate_split(
@@ -139,8 +197,12 @@ def run_paste(args: argparse.Namespace) -> int:
         min_objects=args.min_objects,
         max_objects=args.max_objects,
         allow_repeats=args.allow_repeats,
+        unit=args.paste_unit or "object",
+        scale=args.scale,
+        pan=not args.no_pan,
         image_format=args.image_format,
         progress=not args.quiet,
+        **({} if args.max_angle is None else {"max_angle": args.max_angle}),  # else the library's default
     )
     print(f"{result.split_dir}: {counted(result.generated, 'image')} generated, {result.skipped} already complete")
     return 0

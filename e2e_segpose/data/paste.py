@@ -4,13 +4,25 @@ The paper's training data (Sec. 4.1): the annotated object of real LINEMOD image
 whose real images are its ``test`` split, one annotated object each) is cut out by its mask and
 3 to 8 of them are pasted onto a random background (e.g. PASCAL VOC) at random locations,
 in-plane rotations and scales; the occlusion state and the masks follow from the paste order.
-Any BOP split can be the source (for YCB-Video, the paper pastes the foreground of the
-synthetic images, BOP ``ycbv/train_synt``): every annotated instance of an allowed object that
-is visible enough (``min_visib_fract``) is a candidate.
+For YCB-Video the paper pastes the whole foreground of each synthetic image (BOP
+``ycbv/train_synt``) onto a random background. Two paste units (:data:`PASTE_UNITS`) make them:
 
-**Masks.** An instance is cut out by its ``mask_visib`` file, or, where there is none (or with
-``masks="render"``), by its silhouette rendered from the pose (the paper: "the mask inferred
-from the ground-truth pose"), clipped to the source image.
+- ``unit="object"`` (the LM-O recipe): every annotated instance of an allowed object that is
+  visible enough (``min_visib_fract``) is a candidate; an image gets 3 to 8 of them, each placed
+  on its own;
+- ``unit="foreground"`` (the YCB-Video recipe): an image takes one source image that has a
+  candidate instance and keeps all its annotated instances of the allowed objects together, as
+  they occlude each other there (the union of their masks is the foreground; instances of other
+  objects are left out, background shows where they were; parts of an instance outside the
+  source image stay missing).
+
+Any BOP split can be the source for either.
+
+**Masks.** The instances cut out of a source image are cut by their ``mask_visib`` files, or,
+where one of them has none (or with ``masks="render"``), by their visible parts in a render of
+all the image's annotated instances from their poses (the paper: "the mask inferred from the
+ground-truth pose"), clipped to the source image; their ``visib_fract`` is then the visible
+part of the whole rendered silhouette.
 
 **The pose of a pasted object.** A pasted object is drawn with a scale ``s``, an in-plane angle
 ``a`` and the output pixel ``c`` its origin moves to. With the source camera ``K_s``, the output
@@ -37,12 +49,27 @@ patch in the image keeps that error the same wherever the object is. ``s = 1``, 
 ``c`` the old projection give the identity (same camera); positive ``a`` turns the image
 clockwise. ``tests/data/test_paste.py`` measures the error on the projected keypoints.
 
+**The pose of a pasted foreground.** A foreground is not scaled: it is turned with the camera
+alone, so that its centre (the mean of its mask's pixels, source pixel ``p``, ray
+``r ~ K_s^-1 [p, 1]``) moves to the output pixel ``c`` (uniform, as above; with ``pan=False``
+it stays on its ray, ``c ~ K_o r``) and the image spins by ``a`` about it. With ``A`` and ``B``
+as above for that ray, :func:`foreground_transform` gives ``Q = B A``, every instance's pose
+becomes ``R' = Q R``, ``t' = Q t`` and the foreground is warped by ``H = K_o Q K_s^-1``: exact
+for every point whatever its depth (a camera turning about its centre), so the instances keep
+their relative poses and their mutual occlusions. A scale is not offered (``scale`` must stay
+``(1, 1)``): the scale above is exact only in the plane across one object's ray, and moving
+each object to ``t / s`` keeps it on its ray, at the same image position, where enlarging the
+image about the foreground's centre moves it outward; for several objects at different depths
+and positions no single warp agrees with the moved poses.
+
 **Occlusion.** The pastes of an image are composited far to near (by the new depth
 ``t'_z``), so a later paste occludes the earlier ones, consistently with the depths; the
 colours are warped premultiplied by the mask, so no source background bleeds in. An
 instance's mask is the pixels where its warped mask (bilinear, at least 0.5) is the last one
-pasted: the masks are disjoint. Its ``visib_fract`` is the source's (the part of the object its
-patch shows) times the fraction of the warped patch that stays visible inside the image.
+pasted: the masks are disjoint. A foreground is one paste: its pixels (its warped union mask
+at least 0.5) go each to the instance whose warped mask is largest there, so the source's
+occlusions carry over. An instance's ``visib_fract`` is the source's (the part of the object
+its patch shows) times the fraction of its warped patch that stays visible inside the image.
 ``scene_gt_info.json`` gets ``bbox_obj``, ``px_count_all`` and ``px_count_valid`` (of the warped
 patch, unclipped) only for instances whose source patch showed the whole object
 (``visib_fract`` 1); ``bbox_visib``, ``px_count_visib`` and ``visib_fract`` for all.
@@ -50,7 +77,8 @@ patch, unclipped) only for instances whose source patch showed the whole object
 **Writing, determinism, resuming** are :mod:`e2e_segpose.data.synth`'s: image ``g`` is drawn from
 ``SeedSequence([seed, crc32(split), g])`` alone, files are written by the same BOP writers and
 checked by the same manifest, and a re-run with the same settings (recorded in
-``synth_config.json``, with a checksum of the source's candidate instances) completes the split.
+``synth_config.json``, the paste unit among them, with a checksum of the source instances the
+unit pastes from) completes the split.
 ``out_root/models`` gets the source models of the pasted objects, unless present (then its ids
 must be those objects', and by default they choose them: pasting into ``lmo``'s root takes its 8).
 """
@@ -98,11 +126,13 @@ from e2e_segpose.objects import ObjectModel
 
 __all__ = [
     "MASK_SOURCES",
+    "PASTE_UNITS",
     "PasteSettings",
     "Paste",
     "PastedImage",
     "PasteSource",
     "PasteMaker",
+    "foreground_transform",
     "paste_transform",
     "paste_split",
 ]
@@ -110,6 +140,12 @@ __all__ = [
 MASK_SOURCES = ("auto", "visib", "render")
 """Where a source instance's mask comes from: ``mask_visib`` if present else rendered, always
 ``mask_visib``, always rendered from the pose."""
+
+PASTE_UNITS = ("object", "foreground")
+"""What one paste is: one annotated instance, or the whole foreground of one source image."""
+
+_DEFAULT_SCALE = {"object": (0.8, 1.25), "foreground": (1.0, 1.0)}
+"""The image scale range of each unit when none is given (a foreground is never scaled)."""
 
 _PLACEMENT_MARGIN = 0.05
 """New object positions are uniform in the image less this fraction of its size on each side."""
@@ -127,6 +163,20 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if sin < 1e-15:
         return np.eye(3)  # the rays coincide (they are never opposite: both look forward)
     return _rotation(axis / sin, float(np.arctan2(sin, float(a @ b))))
+
+
+def _camera_turns(
+    ray: np.ndarray, K_out: np.ndarray, angle: float, centre: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``A = Rot(ray -> z)`` and ``B = Rot(z -> r') @ Rot(z, angle)`` of the module docstring, ``(3, 3)`` each.
+
+    ``ray (3,)`` is a unit vector, ``angle`` in degrees, ``centre (2,)`` the output pixel of ``r'``.
+    """
+    z = np.array([0.0, 0.0, 1.0])
+    target = np.linalg.solve(K_out, [float(centre[0]), float(centre[1]), 1.0])
+    to_axis = _rotation_between(ray, z)
+    from_axis = _rotation_between(z, target / np.linalg.norm(target)) @ _rotation(z, np.radians(angle))
+    return to_axis, from_axis
 
 
 def paste_transform(
@@ -154,22 +204,47 @@ def paste_transform(
     t = np.asarray(t, dtype=np.float64)
     if t.shape != (3,) or not t[2] > 0 or not scale > 0:
         raise ValueError(f"need t (3,) with t_z > 0 and scale > 0, got t {t.tolist()} and scale {scale}")
-    z = np.array([0.0, 0.0, 1.0])
-    target = np.linalg.solve(K_out, [float(centre[0]), float(centre[1]), 1.0])
-    to_axis = _rotation_between(t / np.linalg.norm(t), z)
-    from_axis = _rotation_between(z, target / np.linalg.norm(target)) @ _rotation(z, np.radians(angle))
+    to_axis, from_axis = _camera_turns(t / np.linalg.norm(t), K_out, angle, centre)
     Q = from_axis @ to_axis
     H = K_out @ from_axis @ np.diag([scale, scale, 1.0]) @ to_axis @ np.linalg.inv(K_src)
     return Q @ np.asarray(R, dtype=np.float64), Q @ t / scale, H / H[2, 2]
+
+
+def foreground_transform(
+    K_src: np.ndarray, pixel: Sequence[float], K_out: np.ndarray, angle: float, centre: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The camera turn of a pasted foreground (the module docstring): exact for every instance.
+
+    Args:
+        K_src, K_out: ``(3, 3)`` source and output cameras.
+        pixel: ``(2,)`` source pixel of the foreground's centre.
+        angle: in-plane rotation in degrees about it (clockwise in the image).
+        centre: ``(2,)`` output pixel it moves to.
+
+    Returns:
+        ``Q (3, 3)``, the rotation of every pose (``R' = Q R``, ``t' = Q t``), and ``H (3, 3)``,
+        the homography ``K_out Q K_src^-1`` from source to output pixels.
+    """
+    K_src, K_out = check_intrinsics(K_src, "K_src"), check_intrinsics(K_out, "K_out")
+    ray = np.linalg.solve(K_src, [float(pixel[0]), float(pixel[1]), 1.0])
+    to_axis, from_axis = _camera_turns(ray / np.linalg.norm(ray), K_out, angle, centre)
+    Q = from_axis @ to_axis
+    H = K_out @ Q @ np.linalg.inv(K_src)
+    return Q, H / H[2, 2]
 
 
 @dataclass(frozen=True)
 class PasteSettings(SplitNumbering):
     """Everything that determines a pasted split's images (recorded in ``synth_config.json``).
 
-    ``source`` is the source split folder; ``scale`` the ``(lo, hi)`` range of the image scale
-    (log-uniform), ``max_angle`` the largest in-plane rotation in degrees (uniform in
-    ``[-max_angle, max_angle]``); the other fields are :class:`~e2e_segpose.data.synth.SynthSettings`'.
+    ``source`` is the source split folder; ``unit`` one of :data:`PASTE_UNITS`; ``scale`` the
+    ``(lo, hi)`` range of the image scale (log-uniform; default ``(0.8, 1.25)`` for objects; a
+    foreground takes ``(1, 1)`` only, see the module docstring); ``max_angle`` the largest
+    in-plane rotation in degrees (uniform in ``[-max_angle, max_angle]``); ``pan=False`` keeps
+    a foreground on its ray instead of moving its centre to a random pixel (objects always
+    move). ``min_objects``, ``max_objects`` and ``allow_repeats`` are the object unit's (a
+    foreground has its source image's instances); the other fields are
+    :class:`~e2e_segpose.data.synth.SynthSettings`'.
     """
 
     source: str
@@ -182,8 +257,10 @@ class PasteSettings(SplitNumbering):
     min_objects: int = 3
     max_objects: int = 8
     allow_repeats: bool = False
-    scale: tuple[float, float] = (0.8, 1.25)
+    unit: str = "object"
+    scale: tuple[float, float] | None = None  # None: the unit's default, _DEFAULT_SCALE
     max_angle: float = 180.0
+    pan: bool = True
     min_visib_fract: float = 0.5
     masks: str = "auto"
     backgrounds: str | None = None
@@ -199,10 +276,19 @@ class PasteSettings(SplitNumbering):
         object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(np.reshape(self.K, (3, 3))).flat))
         if not 1 <= self.min_objects <= self.max_objects:
             raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
-        lo, hi = (float(v) for v in self.scale)
+        if self.unit not in PASTE_UNITS:
+            raise ValueError(f"unit must be one of {PASTE_UNITS}, got {self.unit!r}")
+        lo, hi = (float(v) for v in (_DEFAULT_SCALE[self.unit] if self.scale is None else self.scale))
         if not 0 < lo <= hi:
             raise ValueError(f"scale must be (lo, hi) with 0 < lo <= hi, got {self.scale}")
+        if self.unit == "foreground" and (lo, hi) != (1.0, 1.0):
+            raise ValueError(
+                f"scale must be (1, 1) when pasting whole foregrounds, got {self.scale}: a scale moves several "
+                "objects at different depths inconsistently with any pose (only a camera turn is exact)"
+            )
         object.__setattr__(self, "scale", (lo, hi))
+        if self.unit == "object" and not self.pan:
+            raise ValueError("pan=False is for pasting whole foregrounds; pasted objects always move")
         if not 0 <= self.max_angle <= 180:
             raise ValueError(f"max_angle must be in [0, 180] degrees, got {self.max_angle}")
         if not 0 < self.min_visib_fract <= 1:
@@ -213,14 +299,20 @@ class PasteSettings(SplitNumbering):
 
 @dataclass(frozen=True)
 class _Cutout:
-    """A source instance's patch: ``rgb (h, w, 3)`` uint8 and ``mask (h, w)`` bool at source pixel
-    ``(x0, y0)``, showing the fraction ``visib_fract`` of the object."""
+    """A patch of a source image: ``rgb (h, w, 3)`` uint8 at source pixel ``(x0, y0)`` and the
+    disjoint masks ``(n, h, w)`` bool of the ``n`` instances it shows (one for an object paste),
+    instance ``k`` showing the fraction ``visib_fracts[k]`` of its object."""
 
     x0: int
     y0: int
     rgb: np.ndarray
-    mask: np.ndarray
-    visib_fract: float
+    masks: np.ndarray
+    visib_fracts: tuple[float, ...]
+
+    def centre(self) -> tuple[float, float]:
+        """``(x, y)`` source pixel of the mean of the masks' pixels."""
+        rows, cols = np.nonzero(self.masks.any(axis=0))
+        return self.x0 + float(cols.mean()), self.y0 + float(rows.mean())
 
 
 class PasteSource:
@@ -272,9 +364,23 @@ class PasteSource:
         self.obj_ids = tuple(sorted(self.items))
         self._renderers: dict[tuple[int, int], Renderer] = {}
 
-    def signature(self) -> dict[str, int]:
-        """The number of candidates and a CRC-32 of their list (scene, image, instance, object)."""
-        keys = [(r.scene_id, r.im_id, g.index, g.obj_id) for i in self.obj_ids for r, g in self.items[i]]
+    def foregrounds(self, obj_ids: Sequence[int]) -> list[tuple[ImageRecord, tuple[GtRecord, ...]]]:
+        """The images with a candidate instance of ``obj_ids``, each with all its instances of them.
+
+        Sorted by ``(scene_id, im_id)``.
+        """
+        wanted = {int(i) for i in obj_ids}
+        records = {(r.scene_id, r.im_id): r for i in sorted(wanted) for r, _ in self.items.get(i, ())}
+        return [(rec, tuple(g for g in rec.gts if g.obj_id in wanted)) for _, rec in sorted(records.items())]
+
+    def signature(self, unit: str = "object") -> dict[str, int]:
+        """The number of instances a paste ``unit`` takes from and a CRC-32 of their list (scene,
+        image, instance, object): the candidates, or all instances of the foregrounds."""
+        if unit == "object":
+            pairs = [(r, g) for i in self.obj_ids for r, g in self.items[i]]
+        else:
+            pairs = [(r, g) for r, gts in self.foregrounds(self.obj_ids) for g in gts]
+        keys = [(r.scene_id, r.im_id, g.index, g.obj_id) for r, g in pairs]
         return {"instances": len(keys), "crc32": zlib.crc32(repr(keys).encode())}
 
     def first_camera(self) -> tuple[np.ndarray, tuple[int, int]]:
@@ -282,23 +388,40 @@ class PasteSource:
         rec, _ = self.items[self.obj_ids[0]][0]
         return rec.K, read_image(rec.scene_dir / "rgb" / rec.rgb_name).shape[1::-1]
 
-    def cutout(self, rec: ImageRecord, gt: GtRecord) -> _Cutout:
-        """Cut one instance out of its image (by ``mask_visib`` or its rendered silhouette)."""
+    def cutout(self, rec: ImageRecord, gts: Sequence[GtRecord]) -> _Cutout:
+        """Cut instances ``gts`` of image ``rec`` out together (by ``mask_visib`` or a render, see
+        the module docstring), in the box of their masks' union."""
         image = read_image(rec.scene_dir / "rgb" / rec.rgb_name)
         h, w = image.shape[:2]
-        path = rec.scene_dir / "mask_visib" / f"{rec.im_id:06d}_{gt.index:06d}.png"
-        if self.masks == "visib" or (self.masks == "auto" and path.is_file()):
-            mask, visib = read_mask(path, (h, w)), gt.visib_fract
+        paths = [rec.scene_dir / "mask_visib" / f"{rec.im_id:06d}_{gt.index:06d}.png" for gt in gts]
+        if self.masks == "visib" or (self.masks == "auto" and all(path.is_file() for path in paths)):
+            masks, visib = np.stack([read_mask(path, (h, w)) for path in paths]), [gt.visib_fract for gt in gts]
         else:
-            renderer = self._renderers.get((w, h)) or self._renderers.setdefault((w, h), Renderer(w, h))
-            full = renderer.silhouettes([(self.models[gt.obj_id], gt.R, gt.t)], rec.K)[0]
-            mask, visib = full.in_image(w, h), full.count_in_image(w, h) / max(full.area, 1)
-        cols, rows = np.flatnonzero(mask.any(axis=0)), np.flatnonzero(mask.any(axis=1))
+            masks, visib = self._rendered_masks(rec, gts, w, h)
+        union = masks.any(axis=0)
+        cols, rows = np.flatnonzero(union.any(axis=0)), np.flatnonzero(union.any(axis=1))
         if len(cols) == 0:
-            raise ValueError(f"{path}: the mask of instance {gt.index} (obj_id {gt.obj_id}) is empty")
+            which = ", ".join(f"{gt.index} (obj_id {gt.obj_id})" for gt in gts)
+            raise ValueError(f"{rec.scene_dir}: image {rec.im_id}: the masks of instances {which} are empty")
         x0, y0 = max(int(cols[0]) - 1, 0), max(int(rows[0]) - 1, 0)  # 1 px margin for interpolation
         x1, y1 = min(int(cols[-1]) + 2, w), min(int(rows[-1]) + 2, h)
-        return _Cutout(x0, y0, image[y0:y1, x0:x1], mask[y0:y1, x0:x1], float(min(visib, 1.0)))
+        fracts = tuple(float(min(v, 1.0)) for v in visib)
+        return _Cutout(x0, y0, image[y0:y1, x0:x1], masks[:, y0:y1, x0:x1], fracts)
+
+    def _rendered_masks(
+        self, rec: ImageRecord, gts: Sequence[GtRecord], width: int, height: int
+    ) -> tuple[np.ndarray, list[float]]:
+        """The visible masks ``(n, H, W)`` bool and fractions of ``gts`` in a render of every annotated
+        instance of ``rec`` (those with a model: they occlude each other as in the image)."""
+        drawn = [g for g in rec.gts if g.obj_id in self.models]
+        items = [(self.models[g.obj_id], g.R, g.t) for g in drawn]
+        key = (width, height)
+        renderer = self._renderers.get(key) or self._renderers.setdefault(key, Renderer(width, height))
+        labels = renderer.render(items, rec.K).labels
+        silhouettes = renderer.silhouettes(items, rec.K, labels)
+        at = {g.index: k for k, g in enumerate(drawn)}
+        masks = np.stack([labels == at[gt.index] for gt in gts])
+        return masks, [np.count_nonzero(m) / max(silhouettes[at[gt.index]].area, 1) for m, gt in zip(masks, gts)]
 
     def close(self) -> None:
         for renderer in self._renderers.values():
@@ -313,8 +436,10 @@ class Paste:
         source: ``(scene_id, im_id, instance)`` in the source split.
         obj_id: the object.
         scale, angle, centre: the image scale, in-plane angle (degrees) and output pixel ``(2,)``
-            of the object's origin.
-        homography: ``(3, 3)`` source pixels -> output pixels (:func:`paste_transform`).
+            of the object's origin (a foreground's instances: ``1``, and the angle and new pixel
+            of the foreground's centre, the same for all).
+        homography: ``(3, 3)`` source pixels -> output pixels (:func:`paste_transform`,
+            :func:`foreground_transform`).
         R, t: the written pose (``t`` metres).
         source_visib_fract: the part of the object the source patch shows.
     """
@@ -334,7 +459,8 @@ class Paste:
 class PastedImage:
     """One generated image: the sample, and per instance (same order) its paste and warped patch.
 
-    ``silhouettes[k]`` is the warped patch mask of instance ``k`` before occlusion, unclipped.
+    ``silhouettes[k]`` is the warped patch mask of instance ``k`` before occlusion by later
+    pastes, unclipped (for a foreground's instance: its warped source mask).
     """
 
     sample: Sample
@@ -342,22 +468,34 @@ class PastedImage:
     silhouettes: list[Silhouette]
 
 
-def _overlap(sil: Silhouette, width: int, height: int) -> tuple[tuple[slice, slice], tuple[slice, slice]] | None:
-    """Slices of ``sil.mask`` and of a ``width x height`` image where they overlap (``None`` if nowhere)."""
-    h, w = sil.mask.shape
-    xa, ya, xb, yb = max(sil.x0, 0), max(sil.y0, 0), min(sil.x0 + w, width), min(sil.y0 + h, height)
-    if xa >= xb or ya >= yb:
-        return None
-    return (slice(ya - sil.y0, yb - sil.y0), slice(xa - sil.x0, xb - sil.x0)), (slice(ya, yb), slice(xa, xb))
+@dataclass(frozen=True)
+class _Layer:
+    """A patch warped into the output box whose top left pixel is ``(x0, y0)``: its alpha
+    ``(h, w)`` float32, premultiplied colour ``(h, w, 3)`` float32 and the disjoint masks
+    ``(h, w)`` bool of its instances (alpha at least 0.5, each pixel to one instance)."""
+
+    x0: int
+    y0: int
+    alpha: np.ndarray
+    premult: np.ndarray
+    masks: list[np.ndarray]
+
+    def overlap(self, width: int, height: int) -> tuple[tuple[slice, slice], tuple[slice, slice]] | None:
+        """Slices of the box and of a ``width x height`` image where they overlap (``None`` if nowhere)."""
+        h, w = self.alpha.shape
+        xa, ya, xb, yb = max(self.x0, 0), max(self.y0, 0), min(self.x0 + w, width), min(self.y0 + h, height)
+        if xa >= xb or ya >= yb:
+            return None
+        return (slice(ya - self.y0, yb - self.y0), slice(xa - self.x0, xb - self.x0)), (slice(ya, yb), slice(xa, xb))
 
 
-def _warp(cut: _Cutout, H: np.ndarray) -> tuple[Silhouette, np.ndarray, np.ndarray]:
-    """Warp a patch by ``H`` (source -> output pixels) into the output box it covers.
+def _warp(cut: _Cutout, H: np.ndarray) -> _Layer:
+    """Warp a patch by ``H`` (source -> output pixels, bilinear) into the output box it covers.
 
-    Returns the warped mask as a :class:`Silhouette` (alpha at least 0.5), its alpha ``(h, w)``
-    float32 and its premultiplied colour ``(h, w, 3)`` float32.
+    The alpha is the warped union of the masks; a pixel where it is at least 0.5 goes to the
+    instance whose warped mask is largest there.
     """
-    h, w = cut.mask.shape
+    h, w = cut.rgb.shape[:2]
     H = H @ np.array([[1.0, 0.0, cut.x0], [0.0, 1.0, cut.y0], [0.0, 0.0, 1.0]])  # from patch pixels
     corners = np.array([[-0.5, -0.5, 1.0], [w - 0.5, -0.5, 1.0], [-0.5, h - 0.5, 1.0], [w - 0.5, h - 0.5, 1.0]])
     uvw = corners @ H.T
@@ -367,20 +505,28 @@ def _warp(cut: _Cutout, H: np.ndarray) -> tuple[Silhouette, np.ndarray, np.ndarr
     x0, y0 = (int(v) - 1 for v in np.floor(uv.min(axis=0)))
     x1, y1 = (int(v) + 2 for v in np.ceil(uv.max(axis=0)))
     to_box = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
-    alpha = cut.mask.astype(np.float32)
-    size, flags = (x1 - x0, y1 - y0), cv2.INTER_LINEAR
-    alpha = cv2.warpPerspective(alpha, to_box, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    premult = cv2.warpPerspective(
-        cut.rgb.astype(np.float32) * cut.mask[..., None], to_box, size, flags=flags, borderMode=cv2.BORDER_CONSTANT
-    )
-    return Silhouette(x0, y0, alpha >= 0.5), alpha, premult
+
+    def warped(image: np.ndarray) -> np.ndarray:
+        return cv2.warpPerspective(
+            image, to_box, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+
+    union = cut.masks.any(axis=0)
+    alpha = warped(union.astype(np.float32))
+    premult = warped(cut.rgb.astype(np.float32) * union[..., None])
+    inside = alpha >= 0.5
+    if len(cut.masks) == 1:
+        return _Layer(x0, y0, alpha, premult, [inside])
+    owner = np.argmax(np.stack([warped(m.astype(np.float32)) for m in cut.masks]), axis=0)
+    return _Layer(x0, y0, alpha, premult, [inside & (owner == k) for k in range(len(cut.masks))])
 
 
 class PasteMaker:
     """Makes (and writes) the images of a pasted split.
 
-    Per image, in this order from the image's generator: the background, the number of
-    objects, then per object its id, its source instance, scale, angle and new position.
+    Per image, in this order from the image's generator: the background, then for objects the
+    number of objects and per object its id, its source instance, scale, angle and new position;
+    for a foreground its source image, angle and (with ``pan``) new position.
     """
 
     def __init__(self, settings: PasteSettings, source: PasteSource, backgrounds: BackgroundSource | None = None):
@@ -389,26 +535,52 @@ class PasteMaker:
             raise ValueError(f"the source has no candidate instances of objects {absent}")
         self.settings, self.source = settings, source
         self.backgrounds = backgrounds if backgrounds is not None else background_source(settings.backgrounds)
+        self.foregrounds = source.foregrounds(settings.obj_ids) if settings.unit == "foreground" else []
 
-    def _plan(self, rng: np.random.Generator) -> list[tuple[Paste, _Cutout]]:
-        """Draw the image's objects, their sources and placements."""
+    def _position(self, rng: np.random.Generator) -> tuple[float, float]:
+        """A uniform random output pixel ``(x, y)``, ``_PLACEMENT_MARGIN`` off the borders."""
+        s = self.settings
+        mx, my = _PLACEMENT_MARGIN * s.width, _PLACEMENT_MARGIN * s.height
+        return float(rng.uniform(mx, s.width - 1 - mx)), float(rng.uniform(my, s.height - 1 - my))
+
+    def _plan_objects(self, rng: np.random.Generator) -> list[tuple[list[Paste], _Cutout]]:
+        """Draw the image's objects, their sources and placements: one paste each, far to near."""
         s, K = self.settings, self.settings.camera
         count = int(rng.integers(s.min_objects, s.max_objects + 1))
         ids = np.asarray(s.obj_ids)
         chosen = rng.choice(ids, size=count if s.allow_repeats else min(count, len(ids)), replace=s.allow_repeats)
-        (lo, hi), mx, my = s.scale, _PLACEMENT_MARGIN * s.width, _PLACEMENT_MARGIN * s.height
+        lo, hi = s.scale
         out = []
         for obj_id in chosen:
             candidates = self.source.items[int(obj_id)]
             rec, gt = candidates[int(rng.integers(len(candidates)))]
             scale = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
             angle = float(rng.uniform(-s.max_angle, s.max_angle))
-            centre = (float(rng.uniform(mx, s.width - 1 - mx)), float(rng.uniform(my, s.height - 1 - my)))
+            centre = self._position(rng)
             R, t, H = paste_transform(rec.K, gt.R, gt.t, K, scale, angle, centre)
-            cut = self.source.cutout(rec, gt)
+            cut = self.source.cutout(rec, [gt])
             source = (rec.scene_id, rec.im_id, gt.index)
-            out.append((Paste(source, gt.obj_id, scale, angle, centre, H, R, t, cut.visib_fract), cut))
-        return sorted(out, key=lambda item: -item[0].t[2])  # far to near: later pastes occlude earlier ones
+            out.append(([Paste(source, gt.obj_id, scale, angle, centre, H, R, t, cut.visib_fracts[0])], cut))
+        return sorted(out, key=lambda item: -item[0][0].t[2])  # far to near: later pastes occlude earlier ones
+
+    def _plan_foreground(self, rng: np.random.Generator) -> list[tuple[list[Paste], _Cutout]]:
+        """Draw the image's source image and its camera turn: one paste of all its instances."""
+        s = self.settings
+        rec, gts = self.foregrounds[int(rng.integers(len(self.foregrounds)))]
+        angle = float(rng.uniform(-s.max_angle, s.max_angle))
+        cut = self.source.cutout(rec, gts)
+        pixel = cut.centre()
+        if s.pan:
+            centre = self._position(rng)
+        else:  # the output pixel on the centre's ray
+            u, v, w = s.camera @ np.linalg.solve(rec.K, [pixel[0], pixel[1], 1.0])
+            centre = (float(u / w), float(v / w))
+        Q, H = foreground_transform(rec.K, pixel, s.camera, angle, centre)
+        pastes = [
+            Paste((rec.scene_id, rec.im_id, gt.index), gt.obj_id, 1.0, angle, centre, H, Q @ gt.R, Q @ gt.t, visib)
+            for gt, visib in zip(gts, cut.visib_fracts)
+        ]
+        return [(pastes, cut)]
 
     def make(self, index: int) -> PastedImage:
         """Generate image ``index`` (deterministic) without writing it."""
@@ -417,15 +589,18 @@ class PasteMaker:
         canvas = self.backgrounds(rng, s.width, s.height).astype(np.float32)
         labels = np.full((s.height, s.width), -1, dtype=np.int32)
         pastes, silhouettes = [], []
-        for k, (paste, cut) in enumerate(self._plan(rng)):
-            sil, alpha, premult = _warp(cut, paste.homography)
-            where = _overlap(sil, s.width, s.height)
+        plan = self._plan_objects(rng) if s.unit == "object" else self._plan_foreground(rng)
+        for group, cut in plan:  # instances pasted together share one homography
+            layer = _warp(cut, group[0].homography)
+            where = layer.overlap(s.width, s.height)
             if where is not None:
                 src, dst = where
-                canvas[dst] = premult[src] + (1.0 - alpha[src][..., None]) * canvas[dst]
-                labels[dst][sil.mask[src]] = k
-            pastes.append(paste)
-            silhouettes.append(sil)
+                canvas[dst] = layer.premult[src] + (1.0 - layer.alpha[src][..., None]) * canvas[dst]
+            for paste, mask in zip(group, layer.masks, strict=True):
+                if where is not None:
+                    labels[dst][mask[src]] = len(pastes)
+                pastes.append(paste)
+                silhouettes.append(Silhouette(layer.x0, layer.y0, mask))
         instances = []
         for k, (paste, sil) in enumerate(zip(pastes, silhouettes)):
             visible = labels == k
@@ -488,8 +663,10 @@ def paste_split(
     min_objects: int = 3,
     max_objects: int = 8,
     allow_repeats: bool = False,
-    scale: tuple[float, float] = (0.8, 1.25),
+    unit: str = "object",
+    scale: tuple[float, float] | None = None,
     max_angle: float = 180.0,
+    pan: bool = True,
     min_visib_fract: float = 0.5,
     masks: str = "auto",
     models_subdir: str = "models",
@@ -513,19 +690,27 @@ def paste_split(
             source object with candidates), e.g. ``lmo``'s ``1, 5, 6, 8, 9, 10, 11, 12``.
         width, height, K: output image size and ``(3, 3)`` camera (default: the size of the first
             candidate's image, and its camera scaled to the output size).
-        min_objects, max_objects: range of the number of pasted objects per image.
-        allow_repeats: allow several instances of one object per image.
-        scale: ``(lo, hi)`` range of the image scale (log-uniform).
+        min_objects, max_objects: range of the number of pasted objects per image (``unit="object"``).
+        allow_repeats: allow several instances of one object per image (``unit="object"``).
+        unit: one of :data:`PASTE_UNITS`: paste objects one by one (the LM-O recipe) or the
+            whole foreground of one source image (the YCB-Video recipe, from ``ycbv/train_synt``).
+        scale: ``(lo, hi)`` range of the image scale (log-uniform; default ``(0.8, 1.25)`` for
+            objects; for foregrounds only ``(1, 1)``: no scale is exact for several objects).
         max_angle: in-plane rotations are uniform in ``[-max_angle, max_angle]`` degrees.
-        min_visib_fract: source instances less visible than this are not cut out.
+        pan: move a foreground's centre to a random pixel (else it stays on its ray; objects
+            always move).
+        min_visib_fract: source instances less visible than this are not cut out (foregrounds:
+            source images without such an instance are not used; their other instances come
+            along however hidden).
         masks: one of :data:`MASK_SOURCES`.
         models_subdir: the source's models folder.
         image_format, images_per_scene, flush_every, progress: as
             :func:`e2e_segpose.data.synth.generate_split`.
 
     Raises:
-        ValueError: bad arguments, a source without candidates, an output split equal to the
-            source, or one made with other settings or holding more than ``n`` images.
+        ValueError: bad arguments (a scale other than ``(1, 1)`` for foregrounds), a source
+            without candidates, an output split equal to the source, or one made with other
+            settings or holding more than ``n`` images.
         FileNotFoundError: the source split or models, or ``backgrounds``, do not exist.
     """
     if n < 1 or flush_every < 1:
@@ -547,7 +732,8 @@ def paste_split(
         source=str(source_dir.resolve()), obj_ids=source.obj_ids, width=width, height=height,
         K=tuple(np.asarray(K, dtype=np.float64).reshape(-1)), split=split, seed=int(seed),
         min_objects=int(min_objects), max_objects=int(max_objects), allow_repeats=bool(allow_repeats),
-        scale=tuple(scale), max_angle=float(max_angle), min_visib_fract=float(min_visib_fract), masks=masks,
+        unit=unit, scale=None if scale is None else tuple(scale), max_angle=float(max_angle), pan=bool(pan),
+        min_visib_fract=float(min_visib_fract), masks=masks,
         backgrounds=None if backgrounds is None else str(Path(backgrounds).resolve()),
         image_format=image_format, images_per_scene=int(images_per_scene),
     )  # fmt: skip
@@ -558,7 +744,7 @@ def paste_split(
         **asdict(settings),
         **{key: list(getattr(settings, key)) for key in ("K", "obj_ids", "scale")},  # as JSON reads them back
         "objects": objects_signature(objects),
-        "source_instances": source.signature(),
+        "source_instances": source.signature(settings.unit),
     }
     check_or_write_config(split_dir, record)
     check_no_images_beyond(split_dir, settings, n)  # type: ignore[arg-type]  # it reads images_per_scene

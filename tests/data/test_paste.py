@@ -1,16 +1,18 @@
 """Cut-and-paste training images (``data.paste``): the pose model, re-rendered masks and keypoints,
-occlusion, determinism, resuming and the source's masks.
+occlusion, determinism, resuming and the source's masks, for pasted objects and whole foregrounds.
 
-The source is a small split the test renders itself: one embedded object per image, as the
-central object of a LINEMOD image.
+The sources are small splits the tests render themselves: one embedded object per image, as the
+central object of a LINEMOD image, and 3 or 4 occluding ones, as a synthetic YCB-Video image.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+from itertools import permutations
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -26,6 +28,8 @@ W, H, N = 160, 120, 6
 K_SRC = intrinsics_matrix(220.0, 222.0, 79.5, 59.5)
 PASTE = {"n": N, "seed": 0, "min_objects": 3, "max_objects": 4, "min_visib_fract": 1.0, "image_format": "png"}
 """The pasted split of these tests: only wholly visible sources, so every patch is a whole object."""
+FOREGROUNDS = {"n": 10, "seed": 0, "unit": "foreground", "image_format": "png"}
+"""The pasted foregrounds of these tests: the default random turns."""
 
 
 def _files(root: Path, skip: tuple[str, ...] = ()) -> dict[str, bytes]:
@@ -48,16 +52,38 @@ def source(tmp_path_factory) -> Path:
     return root
 
 
+def _maker(out: Path, source: Path, min_visib_fract: float) -> PasteMaker:
+    """A maker of the images of the pasted split ``out/train``, from its recorded settings."""
+    config = json.loads((out / "train" / "synth_config.json").read_text())
+    fields = set(PasteSettings.__dataclass_fields__)
+    settings = PasteSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in fields})
+    return PasteMaker(settings, PasteSource(source, "train", settings.obj_ids, min_visib_fract=min_visib_fract))
+
+
 @pytest.fixture(scope="module")
 def pasted(source, tmp_path_factory) -> tuple[Path, PasteMaker]:
     """The pasted split (one uninterrupted run) and a maker of the same images."""
     out = tmp_path_factory.mktemp("pasted")
     result = paste_split(source, "train", out, progress=False, **PASTE)
     assert (result.generated, result.skipped) == (N, 0)
-    config = json.loads((out / "train" / "synth_config.json").read_text())
-    fields = set(PasteSettings.__dataclass_fields__)
-    settings = PasteSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in fields})
-    return out, PasteMaker(settings, PasteSource(source, "train", settings.obj_ids, min_visib_fract=1.0))
+    return out, _maker(out, source, min_visib_fract=1.0)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> Path:
+    """``root/train``: 6 rendered 160x120 images of 3 or 4 occluding embedded objects each."""
+    root = tmp_path_factory.mktemp("paste_scenes")
+    generate_split(root, "train", n=6, width=W, height=H, K=K_SRC, min_objects=3, max_objects=4, seed=7,
+                   image_format="png", progress=False)  # fmt: skip
+    return root
+
+
+@pytest.fixture(scope="module")
+def foregrounds(scenes, tmp_path_factory) -> tuple[Path, PasteMaker]:
+    """Whole foregrounds of ``scenes`` pasted with random turns (in-plane and pan), and their maker."""
+    out = tmp_path_factory.mktemp("foregrounds")
+    paste_split(scenes, "train", out, progress=False, **FOREGROUNDS)
+    return out, _maker(out, scenes, min_visib_fract=0.5)
 
 
 def test_the_pose_model_is_exact_for_rotation_and_translation_and_close_for_scale(rng):
@@ -243,3 +269,121 @@ def test_synth_paste_from_writes_the_same_split_as_the_library(pasted, source, t
     assert _files(cli_out) == _files(out)
     assert main([*argv, "--heldout"]) == 2
     assert "--paste-from does not take --heldout" in capsys.readouterr().err
+
+
+def _in_frame(Hm: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``(height, width)`` bool: the output pixels that ``Hm`` (source -> output) maps a source pixel to."""
+    rows, cols = np.mgrid[0:height, 0:width]
+    uv = _homography(np.linalg.inv(Hm), np.stack([cols.ravel(), rows.ravel()], axis=1).astype(float))
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < height - 0.5)
+    return inside.reshape(height, width)
+
+
+def _foreground_images(out: Path, maker: PasteMaker, scenes: Path):
+    """``(written sample, its source sample, homography)`` per image of a pasted-foreground split."""
+    src = {(s.scene_id, s.im_id): s for s in BopDataset(scenes, "train")}
+    for i, got in enumerate(BopDataset(out, "train")):
+        pastes = maker.make(i).pastes
+        assert len({p.source[:2] for p in pastes}) == 1  # one source image per output image
+        was = src[pastes[0].source[:2]]
+        assert [p.source[2] for p in pastes] == list(range(len(was.instances)))  # all its instances, in order
+        yield got, was, pastes[0].homography
+
+
+def test_foreground_poses_masks_and_keypoints_agree_with_a_render(foregrounds, scenes):
+    """One camera turn moves every pose; re-rendered at the written poses, the instances' keypoints
+    are the warped source keypoints and their masks, within the turned source frame, the written ones."""
+    out, maker = foregrounds
+    models = {o.obj_id: o for o in BopDataset(out, "train").objects}
+    renderer = Renderer(W, H)
+    ious, errors, fractions = [], [], []
+    for got, was, Hm in _foreground_images(out, maker, scenes):
+        assert [g.obj_id for g in got.instances] == [w.obj_id for w in was.instances]
+        Q = got.instances[0].R @ was.instances[0].R.T
+        items = [(models[g.obj_id], g.R, g.t) for g in got.instances]
+        labels = renderer.render(items, got.K).labels
+        silhouettes = renderer.silhouettes(items, got.K, labels)
+        frame = _in_frame(Hm, W, H)  # what the source image saw
+        for k, (g, w) in enumerate(zip(got.instances, was.instances, strict=True)):
+            np.testing.assert_allclose(g.R, Q @ w.R, atol=1e-12)
+            np.testing.assert_allclose(g.t, Q @ w.t, atol=1e-12)
+            keypoints = models[g.obj_id].keypoints
+            warped = _homography(Hm, project_points(keypoints, K_SRC, w.R, w.t))
+            errors.append(np.abs(project_points(keypoints, got.K, g.R, g.t) - warped).max())
+            expected = (labels == k) & frame
+            if expected.sum() >= 100:
+                ious.append((expected & g.mask_visib).sum() / (expected | g.mask_visib).sum())
+                fractions.append((g.visib_fract, expected.sum() / silhouettes[k].area))
+    assert max(errors) < 1e-6  # a camera turn is exact, whatever the depths
+    assert len(ious) >= 10 and min(ious) > 0.9 and np.median(ious) > 0.95, ious
+    written, rendered = np.array(fractions).T
+    assert np.abs(written - rendered).max() < 0.05, fractions  # visib_fract: the part the image shows
+    assert (written < 1).sum() >= 5  # occluded, cut by the image border or by the source's
+
+
+def test_foreground_keeps_the_source_occlusions(foregrounds, scenes):
+    """An instance hidden by another in the source is hidden by the same one, as much, once turned;
+    no instance hides one it did not hide in the source."""
+    out, maker = foregrounds
+    models = {o.obj_id: o for o in BopDataset(out, "train").objects}
+    renderer = Renderer(W, H)
+    kept = 0
+    for got, was, Hm in _foreground_images(out, maker, scenes):
+        assert np.sum([g.mask_visib for g in got.instances], axis=0).max() <= 1  # disjoint masks
+        alone_src = renderer.silhouettes([(models[w.obj_id], w.R, w.t) for w in was.instances], K_SRC)
+        alone_out = renderer.silhouettes([(models[g.obj_id], g.R, g.t) for g in got.instances], got.K)
+        for a, b in permutations(range(len(got.instances)), 2):
+            hidden_src = alone_src[a].in_image(W, H) & was.instances[b].mask_visib  # a's pixels b covers
+            hidden_out = alone_out[a].in_image(W, H) & got.instances[b].mask_visib
+            rows, cols = np.nonzero(hidden_src)
+            uv = np.rint(_homography(Hm, np.stack([cols, rows], axis=1).astype(float)))
+            expected = np.count_nonzero((uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
+            if expected >= 30:
+                assert 0.75 < hidden_out.sum() / expected < 1.33, (hidden_out.sum(), expected)
+                assert got.instances[a].visib_fract < 1.0
+                kept += 1
+            elif not hidden_src.any():  # at most resampled pixels of a shared boundary: none inside b's mask
+                inner = cv2.erode(got.instances[b].mask_visib.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                assert not (hidden_out & inner).any()
+    assert kept >= 3
+
+
+def test_a_foreground_without_a_turn_is_the_source_foreground(scenes, tmp_path):
+    out = tmp_path / "same"
+    paste_split(scenes, "train", out, progress=False, **{**FOREGROUNDS, "n": 3, "max_angle": 0.0, "pan": False})
+    maker = _maker(out, scenes, min_visib_fract=0.5)
+    for got, was, Hm in _foreground_images(out, maker, scenes):
+        np.testing.assert_allclose(Hm, np.eye(3), atol=1e-12)
+        foreground = np.any([w.mask_visib for w in was.instances], axis=0)
+        np.testing.assert_array_equal(got.image[foreground], was.image[foreground])
+        for g, w in zip(got.instances, was.instances, strict=True):
+            np.testing.assert_allclose(g.R, w.R, atol=1e-12)
+            np.testing.assert_allclose(g.t, w.t, atol=1e-12)
+            np.testing.assert_array_equal(g.mask_visib, w.mask_visib)
+            assert g.visib_fract == pytest.approx(w.visib_fract)
+
+
+def test_foregrounds_refuse_a_scale_and_a_resume_in_another_unit(scenes, tmp_path):
+    with pytest.raises(ValueError, match=r"scale must be \(1, 1\) when pasting whole foregrounds"):
+        paste_split(scenes, "train", tmp_path / "a", progress=False, **{**FOREGROUNDS, "scale": (0.8, 1.25)})
+    assert not (tmp_path / "a").exists()
+    with pytest.raises(ValueError, match="pan=False is for pasting whole foregrounds"):
+        paste_split(scenes, "train", tmp_path / "b", n=1, pan=False, progress=False)
+    paste_split(scenes, "train", tmp_path / "c", n=1, progress=False)  # objects
+    with pytest.raises(ValueError, match=r"other settings \(.*unit"):
+        paste_split(scenes, "train", tmp_path / "c", progress=False, **{**FOREGROUNDS, "n": 1})
+
+
+def test_synth_paste_unit_foreground_writes_the_same_split_as_the_library(foregrounds, scenes, tmp_path, capsys):
+    out, _ = foregrounds
+    argv = ["synth", "--paste-from", str(scenes / "train"), "--n", str(FOREGROUNDS["n"]), "--paste-unit", "foreground"]
+    argv += ["--width", str(W), "--height", str(H), "--image-format", "png", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "cli")]) == 0, capsys.readouterr().err
+    assert _files(tmp_path / "cli") == _files(out)
+    assert main([*argv, "--out", str(tmp_path / "still"), "--n", "1", "--max-angle", "0", "--no-pan"]) == 0
+    config = json.loads((tmp_path / "still" / "train" / "synth_config.json").read_text())
+    assert (config["unit"], config["max_angle"], config["pan"]) == ("foreground", 0.0, False)
+    assert main([*argv, "--out", str(tmp_path / "scaled"), "--scale", "0.8,1.25"]) == 2
+    assert "scale must be (1, 1) when pasting whole foregrounds" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "rendered"), "--n", "1", "--paste-unit", "foreground"]) == 2
+    assert "--paste-unit needs --paste-from" in capsys.readouterr().err
