@@ -99,6 +99,9 @@ SWEEP = {
         "--occlusion": ["", "x"],
         "--rotations": ["", "x"],
         "--image-format": ["", "bmp"],
+        "--paste-unit": ["", "x"],
+        "--scale": ["", "1", "0,1", "2,1", "nan,1", "1,inf", "a,b"],
+        "--max-angle": ["", "-1", "181", "nan", "x"],
     },
     "train": {
         0: RECIPE,
@@ -126,6 +129,7 @@ SWEEP = {
         "--seed": NON_NEGATIVE,
         "--conf-threshold": PROBABILITY,
         "--bop-csv": BOP_CSV,
+        "--batch-size": POSITIVE,
     },
     "predict": {
         0: IN_FILE,
@@ -151,6 +155,7 @@ SWEEP = {
         "--pretrained": IN_FILE,
         "--device": DEVICE,
         "--rotations": ["", "x"],
+        "--batch-size": POSITIVE,
     },
     "compare": {
         "--baseline": IN_FILE,
@@ -161,6 +166,7 @@ SWEEP = {
         "--strategies": STRATEGIES,
         "--conf-threshold": PROBABILITY,
         "--device": DEVICE,
+        "--batch-size": POSITIVE,
     },
 }
 
