@@ -165,6 +165,7 @@ def test_batches_of_images_score_as_one_image_at_a_time(tiny_root):
         errors = [(r.add_m, r.rep_px) for r in a if r.detected], [(r.add_m, r.rep_px) for r in b if r.detected]
         np.testing.assert_allclose(errors[1], errors[0], rtol=1e-4, atol=1e-6)
     for row_one, row_two in zip(one.keypoints.rows(), two.keypoints.rows(), strict=True):
-        assert row_two["cells"] == row_one["cells"] and row_two["kp err px"] == pytest.approx(row_one["kp err px"], 1e-4)
+        assert row_two["cells"] == row_one["cells"]
+        assert row_two["kp err px"] == pytest.approx(row_one["kp err px"], rel=1e-4)
     with pytest.raises(ValueError, match="batch_size"):
         evaluate(model, samples, objects, input_size=(128, 96), batch_size=0)
