@@ -113,7 +113,7 @@ from e2e_segpose.data.render import Renderer, Silhouette
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.synth import (
     SETTINGS_ADDED_LATER,
-    SceneBook,
+    SplitBooks,
     SplitNumbering,
     SynthResult,
     WrittenImage,
@@ -750,26 +750,16 @@ def paste_split(
     check_no_images_beyond(split_dir, settings, n)  # type: ignore[arg-type]  # it reads images_per_scene
     _write_models(source, out_root / "models", objects)
 
-    books: dict[int, SceneBook] = {}
-    todo = []
-    for index in range(n):
-        scene_id, im_id = settings.location(index)
-        book = books.get(scene_id) or books.setdefault(scene_id, SceneBook(split_dir / f"{scene_id:06d}"))
-        if not book.is_complete(im_id):
-            todo.append(index)
+    books = SplitBooks(split_dir, settings, n, flush_every)
+    todo = books.todo
     skipped = n - len(todo)
     bar = tqdm(total=n, initial=skipped, unit="img", desc=f"paste {split}", disable=not progress, dynamic_ncols=True)
     try:
         for index in todo:
-            scene_id, im_id = settings.location(index)
-            book = books[scene_id]
-            book.add(im_id, maker.write(index, split_dir))
-            if book.pending >= flush_every:
-                book.flush()
+            books.add(index, maker.write(index, split_dir))
             bar.update(1)
     finally:
         bar.close()
         source.close()
-        for book in books.values():
-            book.flush()
+        books.flush()
     return SynthResult(split_dir=split_dir, generated=len(todo), skipped=skipped)

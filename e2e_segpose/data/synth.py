@@ -402,6 +402,37 @@ class SceneBook:
             self.pending = 0
 
 
+class SplitBooks:
+    """The :class:`SceneBook` of every scene holding images ``0 .. n - 1`` of a split, and which of
+    those images are still to be made (``todo``, in index order: not complete on disk)."""
+
+    def __init__(self, split_dir: Path, numbering: SplitNumbering, n: int, flush_every: int) -> None:
+        self.numbering = numbering
+        self.flush_every = flush_every
+        self.books: dict[int, SceneBook] = {}
+        self.todo: list[int] = []
+        for index in range(n):
+            scene_id, im_id = numbering.location(index)
+            if scene_id not in self.books:
+                self.books[scene_id] = SceneBook(split_dir / f"{scene_id:06d}")
+            book = self.books[scene_id]
+            if not book.is_complete(im_id):
+                self.todo.append(index)
+
+    def add(self, index: int, record: WrittenImage) -> None:
+        """Record image ``index``; its scene's files are rewritten every ``flush_every`` images."""
+        scene_id, im_id = self.numbering.location(index)
+        book = self.books[scene_id]
+        book.add(im_id, record)
+        if book.pending >= self.flush_every:
+            book.flush()
+
+    def flush(self) -> None:
+        """Write what every scene has pending."""
+        for book in self.books.values():
+            book.flush()
+
+
 @dataclass(frozen=True)
 class SynthResult:
     """Outcome of :func:`generate_split`."""
@@ -536,27 +567,17 @@ def generate_split(
     check_no_images_beyond(split_dir, settings, n)
     prepare_models(out_root / "models", objects, models_path)
 
-    books: dict[int, SceneBook] = {}
-    todo = []
-    for index in range(n):
-        scene_id, im_id = settings.location(index)
-        book = books.get(scene_id) or books.setdefault(scene_id, SceneBook(split_dir / f"{scene_id:06d}"))
-        if not book.is_complete(im_id):
-            todo.append(index)
+    books = SplitBooks(split_dir, settings, n, flush_every)
+    todo = books.todo
     skipped = n - len(todo)
     bar = tqdm(total=n, initial=skipped, unit="img", desc=f"synth {split}", disable=not progress, dynamic_ncols=True)
     records = _records((settings, objects), todo, split_dir, min(workers, max(len(todo), 1)))
     try:
         for record in records:
-            scene_id, im_id = settings.location(record.index)
-            book = books[scene_id]
-            book.add(im_id, record)
-            if book.pending >= flush_every:
-                book.flush()
+            books.add(record.index, record)
             bar.update(1)
     finally:
         records.close()  # stops the workers now, not when the generator is collected
         bar.close()
-        for book in books.values():
-            book.flush()
+        books.flush()
     return SynthResult(split_dir=split_dir, generated=len(todo), skipped=skipped)
