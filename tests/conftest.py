@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 from pathlib import Path
@@ -72,19 +73,45 @@ def tiny_root(tmp_path_factory):
     return root
 
 
+def _tiny_recipe_dict(**optim) -> dict:
+    return {
+        "name": "tiny",
+        "model": {"backbone": "tiny"},
+        "data": TINY_SIZE,
+        "optim": {"batch_size": 2, "optimizer": "adam", "lr": 1e-3, **optim},
+        "augment": {name: {"p": 0.0} for name in ("affine", "erasing", "luminance", "noise")},
+    }
+
+
 def _tiny_recipe(**optim) -> Recipe:
-    return Recipe.from_dict(
-        {
-            "model": {"backbone": "tiny"},
-            "data": TINY_SIZE,
-            "optim": {"batch_size": 2, "optimizer": "adam", "lr": 1e-3, **optim},
-            "augment": {name: {"p": 0.0} for name in ("affine", "erasing", "luminance", "noise")},
-            "name": "tiny",
-        }
-    )
+    return Recipe.from_dict(_tiny_recipe_dict(**optim))
+
+
+def _write_tiny_recipe(path: Path, **optim) -> Path:
+    """``_tiny_recipe(**optim)`` as a TOML file at ``path`` (scalars only: JSON spells them as TOML does)."""
+    lines = []
+    for key, value in _tiny_recipe_dict(**optim).items():
+        if not isinstance(value, dict):
+            lines.append(f"{key} = {json.dumps(value)}")
+            continue
+        lines.append(f"[{key}]")
+        for name, entry in value.items():
+            if isinstance(entry, dict):
+                entry = "{" + ", ".join(f"{k} = {json.dumps(v)}" for k, v in entry.items()) + "}"
+            else:
+                entry = json.dumps(entry)
+            lines.append(f"{name} = {entry}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 @pytest.fixture
 def tiny_recipe():
     """``tiny_recipe(**optim)``: the tiny backbone on the tiny images, batch 2, Adam, no augmentation."""
     return _tiny_recipe
+
+
+@pytest.fixture
+def tiny_recipe_file():
+    """``tiny_recipe_file(path, **optim)``: writes ``tiny_recipe(**optim)`` as a TOML file, returns ``path``."""
+    return _write_tiny_recipe

@@ -16,13 +16,6 @@ from e2e_segpose.cli import main
 from e2e_segpose.data.synth import ImageMaker
 from e2e_segpose.train import baseline
 
-TINY_TOML = (
-    'name = "tiny"\n[model]\nbackbone = "tiny"\n'
-    "[data]\nimage_width = 128\nimage_height = 96\ninput_width = 128\ninput_height = 96\n"
-    '[optim]\nepochs = 3\nbatch_size = 2\noptimizer = "adam"\n'
-    + "".join(f"[augment.{name}]\np = 0.0\n" for name in ("affine", "erasing", "luminance", "noise"))
-)
-
 
 def _interrupted_line(capsys) -> str:
     """The stderr line of the interruption, checked to be the only message (progress bars aside)."""
@@ -38,8 +31,10 @@ def _sigterm() -> None:
     time.sleep(1)  # the handler raises here, at once
 
 
-def test_train_stopped_by_ctrl_c_then_sigterm_says_how_to_resume_and_resumes(tiny_root, tmp_path, monkeypatch, capsys):
-    (tmp_path / "tiny.toml").write_text(TINY_TOML)
+def test_train_stopped_by_ctrl_c_then_sigterm_says_how_to_resume_and_resumes(
+    tiny_root, tiny_recipe_file, tmp_path, monkeypatch, capsys
+):
+    tiny_recipe_file(tmp_path / "tiny.toml", epochs=3)
     out = tmp_path / "run"
     argv = ["train", str(tmp_path / "tiny.toml"), "--data", str(tiny_root), "--out", str(out)]
     real_fit = baseline.fit

@@ -39,27 +39,6 @@ from e2e_segpose.train import baseline, distributed
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PROCESSES = 2
 
-TINY_TOML = """name = "tiny"
-[model]
-backbone = "tiny"
-[data]
-image_width = 128
-image_height = 96
-input_width = 128
-input_height = 96
-[optim]
-epochs = 2
-batch_size = 1
-optimizer = "adam"
-lr = 1e-3
-[augment]
-affine = {p = 0.0}
-erasing = {p = 0.0}
-luminance = {p = 0.0}
-noise = {p = 0.0}
-"""
-"""``tiny_recipe(epochs=2, batch_size=1)`` of ``tests/conftest.py`` as a file: 2 steps per epoch on 4 images."""
-
 
 def test_the_shards_of_the_processes_together_are_one_process_batches():
     seed, epoch, size = 7, 3, 11
@@ -212,7 +191,7 @@ def _assert_weights(checkpoint: Path, expected: dict[str, torch.Tensor]) -> None
         torch.testing.assert_close(got[name], value, rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_two_processes_train_as_one_and_resume_after_a_kill(tiny_root, tiny_recipe, tmp_path):
+def test_two_processes_train_as_one_and_resume_after_a_kill(tiny_root, tiny_recipe, tiny_recipe_file, tmp_path):
     """Process 1 is killed as epoch 2 starts (after epoch 1's checkpoint), and the run is resumed.
 
     The reference (module docstring) is the uninterrupted run: the checkpoint of epoch 1 holds its
@@ -220,8 +199,8 @@ def test_two_processes_train_as_one_and_resume_after_a_kill(tiny_root, tiny_reci
     run fewer than also training two processes straight through; on this machine the weights agree
     to the last bit, and one process with the combined batch instead differs by 4e-3).
     """
-    recipe_file, out = tmp_path / "tiny.toml", tmp_path / "run"
-    recipe_file.write_text(TINY_TOML)
+    # 2 steps per epoch on the 4 images
+    recipe_file, out = tiny_recipe_file(tmp_path / "tiny.toml", epochs=2, batch_size=1), tmp_path / "run"
     command = ["train", str(recipe_file), "--data", str(tiny_root), "--out", str(out), "--device", "cpu"]
     recipe = tiny_recipe(epochs=2, batch_size=1)
     reference = _reference(tiny_root, recipe, 2, tmp_path / "class_weights.json")

@@ -223,31 +223,9 @@ def test_loader_workers_leave_ctrl_c_to_the_training_process(tiny_root, tiny_rec
     assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN  # this process still gets KeyboardInterrupt
 
 
-TINY_TOML = """name = "tiny"
-[model]
-backbone = "tiny"
-[data]
-image_width = 128
-image_height = 96
-input_width = 128
-input_height = 96
-[optim]
-epochs = 40
-batch_size = 2
-optimizer = "adam"
-num_workers = 2
-[augment]
-affine = {p = 0.0}
-erasing = {p = 0.0}
-luminance = {p = 0.0}
-noise = {p = 0.0}
-"""
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_ctrl_c_stops_training_and_its_loader_workers_in_one_line(tiny_root, tiny_recipe, tmp_path):
-    recipe, out = tmp_path / "tiny.toml", tmp_path / "run"
-    recipe.write_text(TINY_TOML)
+def test_ctrl_c_stops_training_and_its_loader_workers_in_one_line(tiny_root, tiny_recipe, tiny_recipe_file, tmp_path):
+    recipe, out = tiny_recipe_file(tmp_path / "tiny.toml", epochs=40, num_workers=2), tmp_path / "run"
     command = [sys.executable, "-m", "e2e_segpose.cli", "train", str(recipe), "--data", str(tiny_root)]
     command += ["--out", str(out)]
     proc = subprocess.Popen(
