@@ -168,16 +168,21 @@ def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_r
 
 
 def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_path):
-    """`make demo` installs train/pretrained/demo.pt under train/recipes/demo.toml: they must agree."""
+    """`make demo` installs train/pretrained/demo.pt under train/recipes/demo.toml: they must agree, and
+    the checkpoint is what `make demo-network` trains: the demo recipe resumed to the epochs it names."""
+    import re
     from pathlib import Path
 
     from e2e_segpose.train.recipe import load_recipe
 
-    shipped = Path(__file__).resolve().parents[2] / "train" / "pretrained" / "demo.pt"
-    installed = install_pretrained(shipped, tmp_path, load_recipe("demo"))
+    root = Path(__file__).resolve().parents[2]
+    [epochs] = re.findall(r"train demo .*--resume --epochs (\d+)", (root / "Makefile").read_text())
+    demo = load_recipe("demo")
+    installed = install_pretrained(root / "train" / "pretrained" / "demo.pt", tmp_path, demo)
     checkpoint = load_checkpoint(installed)
     assert checkpoint.recipe.data.canonical_symmetric and checkpoint.network.backbone == "tiny"
-    assert len(_rows(tmp_path)) == load_recipe("demo").optim.epochs
+    assert checkpoint.recipe == replace(demo, optim=replace(demo.optim, epochs=int(epochs)))
+    assert len(_rows(tmp_path)) == int(epochs)
 
 
 def test_resuming_with_another_recipe_is_refused_naming_what_differs(tiny_root, tiny_recipe, tmp_path):
