@@ -35,6 +35,8 @@ import itertools
 
 import torch
 
+from .reprojection import PlanarProblem, weighted_cost
+
 __all__ = ["weighted_epnp"]
 
 PLANAR_RATIO = 1e-3
@@ -427,36 +429,6 @@ def _procrustes(
     return R, centroid
 
 
-def _candidate_costs(
-    x3d: torch.Tensor, x2d: torch.Tensor, w2: torch.Tensor, weighted: torch.Tensor, KP: torch.Tensor
-) -> torch.Tensor:
-    """The weighted reprojection cost ``sum w^2 ||proj(K, R X + t) - x2d||^2`` of each candidate ``(B, C)``.
-
-    One ``(B, 3C, 3) @ (B, 3, M)`` product projects the points, ``q = K [R | t] [X; 1]``, and one
-    ``(B, C, 2M) @ (B, 2M, 1)`` product sums ``w^2 (q_xy / q_z - x2d)^2`` (``1 / q_z`` taken as 0
-    on the camera plane, so an unweighted point there adds nothing). A candidate that puts a
-    weighted point on or behind the camera plane gets ``+inf`` (as
-    :func:`.reprojection.weighted_cost`). Only arithmetic on the ``(B, C, 3, M)`` arrays: masks
-    and selections on them cost several times more.
-
-    Args:
-        x3d: object points, coordinates first ``(B, 3, M)``.
-        x2d: pixels ``(B, 2, M)``.
-        w2: squared weights ``(B, 2, M)``.
-        weighted: ``(B, M, 1)``, 1 for the points with a non-zero weight, else 0.
-        KP: the candidates' ``K [R | t]`` ``(B, C, 3, 4)``; all in one dtype.
-    """
-    B, C = KP.shape[:2]
-    M = x3d.shape[-1]
-    q = torch.baddbmm(KP[..., 3:].reshape(B, 3 * C, 1), KP[..., :3].reshape(B, 3 * C, 3), x3d).view(B, C, 3, M)
-    depth = q[:, :, 2:]
-    inverse = depth.reciprocal().nan_to_num_(nan=float("nan"), posinf=0.0, neginf=0.0)  # 0 on the camera plane
-    error = torch.addcmul(-x2d[:, None], q[:, :, :2], inverse).square_()
-    cost = torch.bmm(error.view(B, C, 2 * M), w2.reshape(B, 2 * M, 1))[..., 0]
-    behind = torch.bmm(1 - depth.sign().view(B, C, M), weighted)[..., 0]  # > 0: a weighted q_z <= 0
-    return torch.where(behind > 0, float("inf"), cost)
-
-
 def _moments(
     x3d: torch.Tensor, x2d: torch.Tensor, weight: torch.Tensor, K: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -520,14 +492,14 @@ def weighted_epnp(
     kept = (~coplanar).to(null.dtype)
     cam_controls = _matmul(null.flatten(0, 1), _coefficients(null, scale, kept)).view(3, 4, 3, x3d.shape[0])
     R, centroid = _procrustes(cam_controls, axes.permute(1, 2, 0).contiguous(), scale.T.contiguous(), kept)
-    KP = _matmul(K.double().permute(1, 2, 0).contiguous()[:, :, None], torch.cat([R, centroid[:, None]], 1))
-    cost = _candidate_costs(  # of the points centred on c0, so K [R | centroid]
-        points.to(x3d.dtype),
+    centred = PlanarProblem(  # the points centred on c0, whose candidate poses are [R | centroid]
+        torch.cat([points, torch.ones_like(points[:, :1])], 1).to(x3d.dtype),
         pixels.to(x3d.dtype),
-        w2.to(x3d.dtype),
-        pw.sign().to(x3d.dtype)[..., None],
-        KP.permute(3, 2, 0, 1).to(x3d.dtype),
+        weight.transpose(1, 2),
+        K,
+        pw > 0,
     )
+    cost = weighted_cost(centred, torch.cat([R, centroid[:, None]], 1).permute(3, 2, 0, 1).to(x3d.dtype))
     t = centroid - _matmul(R, c0.permute(1, 2, 0).contiguous()[:, :, None])[:, 0]  # (3, C, B)
     pose = torch.cat([R, t[:, None]], 1).permute(3, 2, 0, 1).to(x3d.dtype)  # (B, 3, 3, 4)
     best = torch.where(torch.isfinite(cost), cost, float("inf")).argmin(-1)
