@@ -145,8 +145,8 @@ def refine_estimates(
 
     The solve runs in float32 (step tolerance ``1e-5`` of the pose's scale,
     :func:`e2e_segpose.layers.default_tol`): about half the time of float64, with
-    translations within a micrometre of the float64 optimum on the fusion benchmark's scene
-    (``tests/test_wpnp.py`` checks the agreement).
+    translations 0.2 micrometres from the float64 optimum on the fusion benchmark's scene (one
+    measurement; ``tests/test_wpnp.py`` checks 10 micrometres on a noisy scene).
     """
     if not estimates:
         return []
