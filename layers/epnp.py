@@ -19,14 +19,17 @@ covariance and the five blocks of the normal matrix, :func:`_moments`); the per-
 are coordinates first, ``(B, k, M)``. Everything after that works on tiny matrices, written out
 entry by entry on arrays with the batch last (``(..., B)``): a 4x4 solve is a few dozen
 operations on ``(B,)`` rows (:func:`_solve_augmented`, :func:`_matmul`), far cheaper than a
-batched LAPACK call on ``B`` tiny matrices. Only the two symmetric eigenproblems (the 3x3
-principal axes and the 4x4 null space) go to LAPACK.
+batched LAPACK call on ``B`` tiny matrices; fixed linear maps of such entries (Horn's matrix,
+a quaternion's rotation) are one matrix product over all of them. Only the two symmetric
+eigenproblems (the 3x3 principal axes and the 4x4 null space) go to LAPACK.
 
-Everything runs in float64 with no Python loop over the batch (the candidates' reprojection
-costs in the dtype of the inputs); the result is a starting point for Levenberg-Marquardt, not
-differentiated. No input makes it raise: where a matrix handed to an eigen solver is not
-finite, that problem's pose is NaN, and a non-positive pivot of a solve gives non-finite
-values rather than an error (the caller checks).
+The per-point work (the moments and the candidates' reprojection costs) runs in the dtype of
+the inputs, everything after the sums over the points in float64, with no Python loop over
+the batch: float32 inputs, already rounded to float32, give the float64 inputs' start to about
+float32 accuracy. The result is a starting point for Levenberg-Marquardt, not differentiated.
+No input makes it raise: where a matrix handed to an eigen solver is not finite, that
+problem's pose is NaN, and a non-positive pivot of a solve gives non-finite values rather than
+an error (the caller checks).
 """
 
 from __future__ import annotations
@@ -78,19 +81,22 @@ def _solve_augmented(M: torch.Tensor) -> torch.Tensor:
     """``A^-1 b`` ``(n, k, *batch)`` from the augmented matrix ``M = [A | b]`` ``(n, n + k, *batch)``.
 
     ``A`` symmetric positive definite: Gaussian elimination without pivoting (stable for these
-    matrices), one operation per row; a non-positive pivot gives non-finite entries, never an
-    error.
+    matrices), one multiply-add per row and unknown; a non-positive pivot gives non-finite
+    entries, never an error.
     """
     n = M.shape[0]
     rows = []  # per unknown, its row after elimination: the coefficients of the later unknowns, then the k sides
-    for _ in range(n):
-        row = M[0, 1:] / M[0, :1]
-        rows.append(row)
-        M = M[1:, 1:] - M[1:, :1] * row[None]
-    x = rows[-1][None]
+    for i in range(n):
+        rows.append(M[0, 1:] / M[0, :1])
+        if i < n - 1:
+            M = torch.addcmul(M[1:, 1:], M[1:, :1], rows[-1][None], value=-1)
+    x = M.new_empty((n,) + rows[-1].shape)
+    x[-1] = rows[-1]
     for i in reversed(range(n - 1)):
         later = n - 1 - i
-        x = torch.cat([(rows[i][later:] - (rows[i][:later, None] * x).sum(0))[None], x])
+        torch.addcmul(rows[i][later:], rows[i][:1], x[i + 1], value=-1, out=x[i])
+        for j in range(1, later):
+            x[i].addcmul_(rows[i][j : j + 1], x[i + 1 + j], value=-1)
     return x
 
 
@@ -153,21 +159,37 @@ def _adjugate_table() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.T
 _ADJUGATE = _adjugate_table()
 
 
+def _minor_table() -> tuple[torch.Tensor, torch.Tensor]:
+    """Index tables for :func:`_minors` and :func:`_det4`.
+
+    ``(4, 12)``: per 2x2 minor ``A[r, i] A[r + 1, j] - A[r, j] A[r + 1, i]`` (rows ``r = 0``,
+    then ``r = 2``, columns in the order of :data:`_PAIRS`) its four factors as indices into the
+    flattened matrix; and ``(6,)``: the Laplace signs of the determinant's expansion along
+    rows 0-1 (pair ``k`` of rows 0-1 against the complementary pair ``5 - k`` of rows 2-3).
+    """
+    i, j = _PAIRS.unbind(-1)
+    rows = torch.tensor([0, 2]).repeat_interleave(6)
+    i, j = i.repeat(2), j.repeat(2)
+    factors = torch.stack([4 * rows + i, 4 * rows + 4 + j, 4 * rows + j, 4 * rows + 4 + i])
+    return factors, torch.tensor([1.0, -1.0, 1.0, 1.0, -1.0, 1.0], dtype=torch.float64)
+
+
+_MINORS, _LAPLACE = _minor_table()
+
+
 def _minors(A: torch.Tensor) -> torch.Tensor:
     """The 2x2 minors of rows 0-1, then of rows 2-3, of ``A`` ``(4, 4, *batch)``, ``(12, *batch)``.
 
     Columns in the order of :data:`_PAIRS` (``01, 02, 03, 12, 13, 23``).
     """
-    i, j = _PAIRS.to(A.device).unbind(-1)
-    top = A[0, i] * A[1, j] - A[0, j] * A[1, i]
-    bottom = A[2, i] * A[3, j] - A[2, j] * A[3, i]
-    return torch.cat([top, bottom])
+    a, b, c, d = A.reshape((16,) + A.shape[2:])[_MINORS.to(A.device)]
+    return torch.addcmul(a * b, c, d, value=-1)
 
 
 def _det4(minors: torch.Tensor) -> torch.Tensor:
     """The determinant of a 4x4 matrix from its :func:`_minors` (Laplace expansion along rows 0-1)."""
-    signs = torch.tensor([1.0, -1.0, 1.0, 1.0, -1.0, 1.0], dtype=minors.dtype, device=minors.device)
-    return (minors[:6] * minors[6:].flip(0) * signs.view((6,) + (1,) * (minors.dim() - 1))).sum(0)
+    signs = _LAPLACE.to(minors.device, minors.dtype).view((6,) + (1,) * (minors.dim() - 1))
+    return (minors[:6] * minors[6:].flip(0) * signs).sum(0)
 
 
 def _adjugate(A: torch.Tensor) -> torch.Tensor:
@@ -340,6 +362,44 @@ def _coefficients(null: torch.Tensor, scale: torch.Tensor, kept: torch.Tensor) -
     return _refine_betas(_initial_betas(d, rho, mask, kept), d, rho, mask, kept)
 
 
+def _horn_matrix(F: torch.Tensor) -> torch.Tensor:
+    """Horn's traceless symmetric matrix ``N(F)`` ``(4, 4, *batch)`` of ``F`` ``(3, 3, *batch)``, linear in ``F``.
+
+    Tabulated once (:data:`_HORN`); Horn's ``S_ab = F[b, a]`` pairs object coordinate ``a``
+    with camera coordinate ``b``.
+    """
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = (row.unbind(0) for row in F.transpose(0, 1).unbind(0))
+    return torch.stack(
+        [
+            torch.stack([xx + yy + zz, yz - zy, zx - xz, xy - yx]),
+            torch.stack([yz - zy, xx - yy - zz, xy + yx, zx + xz]),
+            torch.stack([zx - xz, xy + yx, yy - xx - zz, yz + zy]),
+            torch.stack([xy - yx, zx + xz, yz + zy, zz - xx - yy]),
+        ]
+    )
+
+
+def _quaternion_rotation(Q: torch.Tensor) -> torch.Tensor:
+    """The rotation ``(3, 3, *batch)`` of the unit quaternion ``q = (w, x, y, z)`` from ``Q = q q^T``.
+
+    ``Q`` ``(4, 4, *batch)``; linear in ``Q`` (its upper triangle), tabulated once (:data:`_QUATERNION`).
+    """
+    (ww, wx, wy, wz), (_, xx, xy, xz), (_, _, yy, yz), (_, _, _, zz) = (row.unbind(0) for row in Q.unbind(0))
+    return torch.stack(
+        [
+            torch.stack([ww + xx - yy - zz, 2 * (xy - wz), 2 * (xz + wy)]),
+            torch.stack([2 * (xy + wz), ww - xx + yy - zz, 2 * (yz - wx)]),
+            torch.stack([2 * (xz - wy), 2 * (yz + wx), ww - xx - yy + zz]),
+        ]
+    )
+
+
+_HORN = _horn_matrix(torch.eye(9, dtype=torch.float64).view(3, 3, 9)).reshape(16, 9)
+"""``(16, 9)``: ``N(F)`` flattened, as a matrix acting on ``F`` flattened."""
+_QUATERNION = _quaternion_rotation(torch.eye(16, dtype=torch.float64).view(4, 4, 16)).reshape(9, 16)
+"""``(9, 16)``: the rotation flattened, as a matrix acting on ``q q^T`` flattened."""
+
+
 def _rotation(F: torch.Tensor) -> torch.Tensor:
     """The rotation ``Q`` ``(3, 3, *batch)`` maximising ``tr(Q^T F)`` for ``F`` ``(3, 3, *batch)`` of rank 2 or 3.
 
@@ -347,25 +407,18 @@ def _rotation(F: torch.Tensor) -> torch.Tensor:
     top eigenvector of a traceless symmetric 4x4 matrix ``N(F)``, whose largest eigenvalue is
     ``s_1 + s_2 + sign(det F) s_3`` (``s`` the singular values of ``F``). The singular values
     come from the closed-form eigenvalues of ``F^T F`` (:func:`_eigvalsh3`); a few Newton steps
-    on the characteristic polynomial ``l^4 + c2 l^2 + c1 l + c0`` of ``N`` (``c2 = -tr(N^2) / 2``,
-    ``c1 = -8 det F``, ``c0 = det N``) make that eigenvalue exact to rounding, as in Theobald's
-    QCP (Acta Cryst. A, 2005); the eigenvector is the largest column of the adjugate of
-    ``N - l I`` (rank one). This is the SVD solution ``U diag(1, 1, det(U V^T)) V^T`` without a
-    singular value decomposition. ``F`` is first scaled to a largest entry of 1 (no overflow).
+    on the characteristic polynomial ``l^4 + c2 l^2 + c1 l + c0`` of ``N`` (``c2 = -tr(N^2) / 2
+    = -2 ||F||^2``, ``c1 = -8 det F``, ``c0 = det N``) make that eigenvalue exact to rounding, as
+    in Theobald's QCP (Acta Cryst. A, 2005); the eigenvector is the largest column of the
+    adjugate of ``N - l I`` (rank one). This is the SVD solution ``U diag(1, 1, det(U V^T)) V^T``
+    without a singular value decomposition. ``F`` is first scaled to a largest entry of 1 (no
+    overflow). ``N(F)`` and the rotation of a quaternion are linear maps, one matrix product each.
     """
     F = F / F.abs().amax((0, 1), keepdim=True).clamp_min(torch.finfo(F.dtype).tiny)
-    # Horn's S_ab = F[b, a]: object coordinate a against camera coordinate b
-    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = (row.unbind(0) for row in F.transpose(0, 1).unbind(0))
-    N = torch.stack(
-        [
-            torch.stack([xx + yy + zz, yz - zy, zx - xz, xy - yx]),
-            torch.stack([yz - zy, xx - yy - zz, xy + yx, zx + xz]),
-            torch.stack([zx - xz, xy + yx, yy - xx - zz, yz + zy]),
-            torch.stack([xy - yx, zx + xz, yz + zy, zz - xx - yy]),
-        ]
-    )  # (4, 4, *batch)
-    det_F = xx * (yy * zz - yz * zy) - xy * (yx * zz - yz * zx) + xz * (yx * zy - yy * zx)
-    c2 = -0.5 * N.square().sum((0, 1))
+    batch = F.shape[2:]
+    N = (_HORN.to(F) @ F.reshape(9, -1)).view((4, 4) + batch)
+    det_F = (F[:, 0] * torch.linalg.cross(F[:, 1], F[:, 2], dim=0)).sum(0)
+    c2 = -2 * F.square().sum((0, 1))
     c1 = -8 * det_F
     c0 = _det4(_minors(N))
     sigma = _eigvalsh3(_matmul(F.transpose(0, 1), F)).clamp_min(0).sqrt()  # singular values, descending
@@ -374,23 +427,14 @@ def _rotation(F: torch.Tensor) -> torch.Tensor:
         lam2 = lam * lam
         value = (lam2 + c2) * lam2 + c1 * lam + c0
         slope = (4 * lam2 + 2 * c2) * lam + c1
-        lam = lam - torch.where(slope > 0, value / torch.where(slope > 0, slope, 1.0), 0.0)
-    shifted = N - lam * torch.eye(4, dtype=F.dtype, device=F.device).view((4, 4) + (1,) * (F.dim() - 2))
-    adjugate = _adjugate(shifted)  # rank 1, every column a multiple of the eigenvector
+        lam = torch.where(slope > 0, lam - value / slope, lam)
+    N.diagonal(0, 0, 1).sub_(lam[..., None])  # N - lam I
+    adjugate = _adjugate(N)  # rank 1, every column a multiple of the eigenvector
     norms = adjugate.square().sum(0)  # (4, *batch)
-    q, largest = adjugate[:, 0], norms[0]
-    for j in range(1, 4):
-        larger = norms[j] > largest
-        q, largest = torch.where(larger, adjugate[:, j], q), torch.where(larger, norms[j], largest)
-    q = q / largest.sqrt().clamp_min(torch.finfo(F.dtype).tiny)
-    w, x, y, z = q.unbind(0)
-    return torch.stack(
-        [
-            torch.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-            torch.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)]),
-            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z]),
-        ]
-    )
+    largest, column = norms.max(0)
+    q = adjugate.gather(1, column[None, None].expand((4, 1) + batch))[:, 0]
+    outer = (q[:, None] * q[None]).reshape(16, -1) / largest.clamp_min(torch.finfo(F.dtype).tiny).reshape(-1)
+    return (_QUATERNION.to(F) @ outer).view((3, 3) + batch)
 
 
 def _procrustes(
@@ -431,32 +475,32 @@ def _procrustes(
 
 def _moments(
     x3d: torch.Tensor, x2d: torch.Tensor, weight: torch.Tensor, K: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The per-point half of EPnP: every sum over the points that the rest needs, in float64.
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The per-point half of EPnP, in the dtype of the inputs: every sum over the points that the rest needs.
 
     Args:
         x3d, x2d, weight, K: as :func:`weighted_epnp` takes them.
 
     Returns:
-        ``moments`` ``(B, 10, 6)``: the sums over the points of ``h = [1, X, X_k X_l (k <= l)]``
-        (``X`` centred on the weighted centroid) weighted by ``pw`` (the point weights
-        ``w_x^2 + w_y^2``, summing to 1) and by ``[a, b, a x, b y, a x^2 + b y^2]``
-        (:func:`_null_space`; ``a, b`` the squared weights, ``x, y`` the normalised image
-        coordinates); the weighted centroid ``c0`` ``(B, 3, 1)``; coordinates first, the centred
-        points ``(B, 3, M)``, the pixels ``(B, 2, M)`` and the squared weights ``(B, 2, M)``
-        (scaled to a largest one of 1); ``pw`` ``(B, M)``.
+        ``moments`` ``(B, 10, 6)`` in float64: the sums over the points of
+        ``h = [1, X, X_k X_l (k <= l)]`` (``X`` centred on the weighted centroid) weighted by
+        ``pw`` (the point weights ``w_x^2 + w_y^2``, summing to 1) and by
+        ``[a, b, a x, b y, a x^2 + b y^2]`` (:func:`_null_space`; ``a, b`` the squared weights,
+        scaled to a largest one of 1, ``x, y`` the normalised image coordinates); the weighted
+        centroid ``c0`` ``(B, 3, 1)``; coordinates first, the homogeneous centred points
+        ``[1; X]`` ``(B, 4, M)`` and the pixels ``(B, 2, M)``; ``pw`` ``(B, M)``.
     """
     B, M = x3d.shape[:2]
-    h = torch.empty(B, 10, M, dtype=torch.float64, device=x3d.device)  # [1, X - c0, (X - c0)_k (X - c0)_l]
-    data = torch.empty(B, 8, M, dtype=torch.float64, device=x3d.device)  # pixels, then the six weightings
+    h = x3d.new_empty(B, 10, M)  # [1, X - c0, (X - c0)_k (X - c0)_l]
+    data = x3d.new_empty(B, 8, M)  # pixels, then the six weightings
     h[:, 0] = 1.0
     points, pixels, pw, w2 = h[:, 1:4], data[:, :2], data[:, 2], data[:, 3:5]
     for values, rows in ((x3d, points), (x2d, pixels), (weight, w2)):
         rows.copy_(values.transpose(1, 2))
-    w2.square_().div_(w2.amax((1, 2), keepdim=True).clamp_min(1e-300))  # scale-free: no ranking changes
+    w2.div_(w2.abs().amax((1, 2), keepdim=True).clamp_min(torch.finfo(x3d.dtype).tiny)).square_()  # scale-free
     torch.add(w2[:, 0], w2[:, 1], out=pw)
-    pw.div_(pw.sum(-1, keepdim=True).clamp_min(1e-300))
-    K_inv = torch.linalg.inv_ex(K.double())[0]
+    pw.div_(pw.sum(-1, keepdim=True))
+    K_inv = torch.linalg.inv_ex(K.double())[0].to(x3d.dtype)
     rays = torch.baddbmm(K_inv[:, :, 2:], K_inv[:, :, :2], pixels)  # (B, 3, M)
     xn = rays[:, :2].div_(rays[:, 2:])
     torch.mul(w2, xn, out=data[:, 5:7])
@@ -466,8 +510,7 @@ def _moments(
     for k, start in enumerate((4, 7, 9)):
         torch.mul(points[:, k : k + 1], points[:, k:], out=h[:, start : start + 3 - k])
     moments = torch.bmm(h, data[:, 2:].transpose(1, 2))  # (B, 10, 6): weighted by pw, then the null-space weightings
-
-    return moments, c0, points, pixels, w2, pw
+    return moments.double(), c0, h[:, :4], pixels, pw
 
 
 def weighted_epnp(
@@ -486,21 +529,15 @@ def weighted_epnp(
         ``R (B, 3, 3)`` and ``t (B, 3)`` in the dtype of ``x3d``; entries of ill-posed problems
         may be non-finite (the caller checks).
     """
-    moments, c0, points, pixels, w2, pw = _moments(x3d, x2d, weight, K)
+    moments, c0, points, pixels, pw = _moments(x3d, x2d, weight, K)
     axes, scale, G, coplanar, finite = _control_points(moments[:, _OUTER[1:, 1:].to(x3d.device), 0])
     null, finite_null = _null_space(moments[..., 1:], G, coplanar)
     kept = (~coplanar).to(null.dtype)
     cam_controls = _matmul(null.flatten(0, 1), _coefficients(null, scale, kept)).view(3, 4, 3, x3d.shape[0])
     R, centroid = _procrustes(cam_controls, axes.permute(1, 2, 0).contiguous(), scale.T.contiguous(), kept)
-    centred = PlanarProblem(  # the points centred on c0, whose candidate poses are [R | centroid]
-        torch.cat([points, torch.ones_like(points[:, :1])], 1).to(x3d.dtype),
-        pixels.to(x3d.dtype),
-        weight.transpose(1, 2),
-        K,
-        pw > 0,
-    )
-    cost = weighted_cost(centred, torch.cat([R, centroid[:, None]], 1).permute(3, 2, 0, 1).to(x3d.dtype))
-    t = centroid - _matmul(R, c0.permute(1, 2, 0).contiguous()[:, :, None])[:, 0]  # (3, C, B)
+    centred = PlanarProblem(points, pixels, weight.transpose(1, 2), K, pw > 0)  # candidate poses [centroid | R]
+    cost = weighted_cost(centred, torch.cat([centroid[:, None], R], 1).permute(3, 2, 0, 1).to(x3d.dtype))
+    t = centroid - _matmul(R, c0.permute(1, 2, 0).double().contiguous()[:, :, None])[:, 0]  # (3, C, B)
     pose = torch.cat([R, t[:, None]], 1).permute(3, 2, 0, 1).to(x3d.dtype)  # (B, 3, 3, 4)
     best = torch.where(torch.isfinite(cost), cost, float("inf")).argmin(-1)
     pose = pose.gather(1, best.view(-1, 1, 1, 1).expand(-1, 1, 3, 4))[:, 0]

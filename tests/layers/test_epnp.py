@@ -78,3 +78,16 @@ def test_the_start_is_near_the_optimum_of_noisy_problems(planar):
     assert (cost(R0, t0) / optimum.cost).median() < 1.02
     cosine = ((R0.transpose(1, 2) @ optimum.R).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
     assert torch.rad2deg(torch.arccos(cosine.clamp(-1, 1))).quantile(0.9) < 1.0
+
+
+def test_float32_inputs_give_the_float64_start_to_float32_accuracy():
+    """The per-point sums run in the inputs' dtype; the small matrices after them in float64."""
+    P = random_pnp_problems(256, keypoints=8, candidates=10, noise_px=1.0, seed=5)
+    w = P.weight[..., None].expand(-1, -1, 2)
+    R64, t64 = weighted_epnp(P.x3d, P.x2d, w, P.K)
+    R32, t32 = weighted_epnp(*(v.float() for v in (P.x3d, P.x2d, w, P.K)))
+    assert R32.dtype == t32.dtype == torch.float32
+    gap_R = (R32.double() - R64).abs().amax((1, 2))
+    gap_t = (t32.double() - t64).norm(dim=-1) / t64.norm(dim=-1)
+    assert gap_R.median() < 1e-6 and gap_t.median() < 1e-6
+    assert gap_R.max() < 1e-4 and gap_t.max() < 1e-4
