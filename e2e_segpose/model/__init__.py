@@ -1,6 +1,6 @@
 """The two-stream segmentation-driven pose network and its checkpoints.
 
-- :class:`SegPoseNet` (``backbone="darknet53"``: the authors' network; ``"tiny"``: CPU-sized),
+- :class:`SegPoseNet` (``backbone="darknet53"``: the authors' network; ``"tiny"``, ``"tiny-wide"``: CPU-sized),
   returning a :class:`SegPoseOutput`.
 - :func:`load_authors_checkpoint`: the authors' released weights in a ``SegPoseNet``.
 - :func:`save_checkpoint` / :func:`load_checkpoint`: this project's checkpoints.
@@ -8,11 +8,11 @@
 
 from e2e_segpose.model.authors import load_authors_checkpoint
 from e2e_segpose.model.checkpoint import load_checkpoint, save_checkpoint
-from e2e_segpose.model.darknet import ENCODERS
+from e2e_segpose.model.darknet import BACKBONE_SPECS
 from e2e_segpose.model.network import INPUT_MULTIPLE, OUTPUT_STRIDE, SegPoseNet
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
 
-BACKBONES = tuple(ENCODERS)
+BACKBONES = tuple(BACKBONE_SPECS)
 """Valid ``backbone`` names."""
 
 __all__ = [

@@ -4,7 +4,7 @@ On disk a checkpoint is a plain dict saved with ``torch.save`` and readable with
 ``torch.load(weights_only=True)``::
 
     {"format": "e2e-segpose-checkpoint", "format_version": 1,
-     "architecture": {"num_objects": K, "num_keypoints": N, "backbone": "darknet53" | "tiny"},
+     "architecture": {"num_objects": K, "num_keypoints": N, "backbone": one of model.BACKBONES},
      "state_dict": {name: tensor}, "recipe": Recipe.to_dict(),
      "objects": [{"obj_id": int, "name": str, "symmetric": bool, "diameter": float, "keypoints": N x 3}, ...],
      "extra": {"class_weights": [K + 1 floats], "camera": {"K": 3 x 3, "width": int, "height": int},

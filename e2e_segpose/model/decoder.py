@@ -7,7 +7,9 @@ Layout (channel counts for Darknet-53, ``C8, C16, C32 = 256, 512, 1024``), as in
         ─ conv set (5 units, width C16/2) ─ 1x1 to C16/4 ─ deconv 2x2/2 ─┐ concat f8
         ─ conv set (6 units, width C8/2) ─ 1x1 linear conv with bias to the output channels
 
-The segmentation and regression streams are two instances with different output widths.
+The segmentation and regression streams are two instances with different output widths. The
+last conv set, on the output grid, may be given another width (``head_width``; the
+``tiny-wide`` backbone doubles it).
 """
 
 from __future__ import annotations
@@ -47,17 +49,26 @@ class UpBlock(nn.Module):
 class DecoderStream(nn.Module):
     """One decoder stream: encoder features at strides 8, 16, 32 -> ``(B, out_channels, H/8, W/8)``.
 
+    Args:
+        feature_channels: ``(C8, C16, C32)``, the encoder's.
+        out_channels: channels of the prediction.
+        head_width: width of the 1x1 units of the last conv set (its 3x3 units have twice as
+            many channels); ``None`` for Darknet's ``C8 / 2``.
+
     Attributes:
         out: the final linear 1x1 unit (with bias, no BN), the stream's prediction head.
     """
 
-    def __init__(self, feature_channels: tuple[int, int, int], out_channels: int) -> None:
+    def __init__(
+        self, feature_channels: tuple[int, int, int], out_channels: int, head_width: int | None = None
+    ) -> None:
         super().__init__()
         c8, c16, c32 = feature_channels
+        head_width = c8 // 2 if head_width is None else head_width
         self.up32 = UpBlock(c32, c16, c32 // 2)
         self.up16 = UpBlock(self.up32.out_channels, c8, c16 // 2)
-        self.convs = conv_set(self.up16.out_channels, c8 // 2, 6)
-        self.out = ConvUnit(c8, out_channels, 1, batch_norm=False, activation=False)
+        self.convs = conv_set(self.up16.out_channels, head_width, 6)
+        self.out = ConvUnit(2 * head_width, out_channels, 1, batch_norm=False, activation=False)
 
     def forward(self, f8: torch.Tensor, f16: torch.Tensor, f32: torch.Tensor) -> torch.Tensor:
         """``f8 (B, C8, H/8, W/8)``, ``f16 (B, C16, H/16, W/16)``, ``f32 (B, C32, H/32, W/32)``."""

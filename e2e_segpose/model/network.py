@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import torch
 from torch import nn
 
-from e2e_segpose.model.darknet import ENCODERS, DarknetEncoder
+from e2e_segpose.model.darknet import BACKBONE_SPECS, DarknetEncoder
 from e2e_segpose.model.decoder import DecoderStream
 from e2e_segpose.model.inference import inference_copy
 from e2e_segpose.model.layers import DarknetBlock
@@ -65,7 +65,8 @@ class SegPoseNet(nn.Module):
         num_objects: ``K``, number of object classes (the segmentation has ``K + 1`` channels).
         num_keypoints: ``N``, keypoints per object (8 bounding-box corners in the paper).
         backbone: ``"darknet53"`` (the authors' network, 71.3 M parameters for 8 objects) or
-            ``"tiny"`` (same family, 2.9 M parameters, for CPU training).
+            ``"tiny"`` (same family, 2.9 M parameters, for CPU training) or ``"tiny-wide"`` (``tiny``
+            with the decoders' last conv set twice as wide, 3.2 M parameters).
 
     Attributes:
         num_objects, num_keypoints, backbone: the constructor arguments.
@@ -77,12 +78,13 @@ class SegPoseNet(nn.Module):
         super().__init__()
         self.num_objects = _check_count("num_objects", num_objects)
         self.num_keypoints = _check_count("num_keypoints", num_keypoints)
-        if backbone not in ENCODERS:
-            raise ValueError(f"backbone must be one of {sorted(ENCODERS)}, got {backbone!r}")
+        if backbone not in BACKBONE_SPECS:
+            raise ValueError(f"backbone must be one of {sorted(BACKBONE_SPECS)}, got {backbone!r}")
         self.backbone = backbone
-        self.encoder = DarknetEncoder(ENCODERS[backbone])
-        self.seg_stream = DecoderStream(self.encoder.feature_channels, num_objects + 1)
-        self.reg_stream = DecoderStream(self.encoder.feature_channels, 3 * num_keypoints)
+        spec = BACKBONE_SPECS[backbone]
+        self.encoder = DarknetEncoder(spec.encoder)
+        self.seg_stream = DecoderStream(self.encoder.feature_channels, num_objects + 1, spec.head_width)
+        self.reg_stream = DecoderStream(self.encoder.feature_channels, 3 * num_keypoints, spec.head_width)
         self._init_heads()
 
     @property

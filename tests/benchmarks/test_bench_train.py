@@ -1,8 +1,9 @@
 """CPU training throughput of the demo recipe: one step of the paper's losses, batch 8 at 320x256.
 
-Side by side in one run: the demo recipe's step as it was (float32, default memory layout) and as
-it is now (``precision = "bf16"``, ``channels_last = true``). ``extra_info["images_per_s"]`` is the
-throughput of the median round; the ratio of the two medians is the speed-up. Run with ``make
+Side by side in one run: the demo recipe's step as it was (float32, default memory layout), as
+it is now (``precision = "bf16"``, ``channels_last = true``), and as it is now with the
+``tiny-wide`` backbone (``bf16+channels_last+tiny-wide``). ``extra_info["images_per_s"]`` is the
+throughput of the median round; the ratio of two medians is a speed-up. Run with ``make
 bench`` (``OMP_NUM_THREADS=1`` pins one core, as when two jobs share the machine).
 """
 
@@ -21,12 +22,13 @@ from e2e_segpose.train.recipe import load_recipe
 BATCH, HEIGHT, WIDTH, OBJECTS, KEYPOINTS = 8, 256, 320, 6, 8
 
 
-@pytest.mark.parametrize("setting", ["fp32", "bf16+channels_last"])
+@pytest.mark.parametrize("setting", ["fp32", "bf16+channels_last", "bf16+channels_last+tiny-wide"])
 def test_bench_demo_train_step(benchmark, setting):
     recipe = load_recipe("demo")
     optim = recipe.optim if setting != "fp32" else replace(recipe.optim, precision="fp32", channels_last=False)
+    backbone = "tiny-wide" if setting.endswith("tiny-wide") else recipe.model.backbone
     torch.manual_seed(0)
-    model = prepare_model(SegPoseNet(OBJECTS, KEYPOINTS, backbone=recipe.model.backbone).train(), optim)
+    model = prepare_model(SegPoseNet(OBJECTS, KEYPOINTS, backbone=backbone).train(), optim)
     optimizer = make_optimizer(model.parameters(), optim)
     criterion = SegPoseLoss(
         torch.ones(OBJECTS + 1), beta=recipe.loss.beta, gamma=recipe.loss.gamma, tau=recipe.loss.tau
@@ -46,7 +48,7 @@ def test_bench_demo_train_step(benchmark, setting):
     loss = benchmark.pedantic(step, rounds=5, iterations=1, warmup_rounds=2)
     benchmark.extra_info.update(
         setting=setting,
-        backbone=recipe.model.backbone,
+        backbone=backbone,
         input=f"{WIDTH}x{HEIGHT}",
         batch=BATCH,
         threads=torch.get_num_threads(),

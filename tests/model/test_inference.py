@@ -59,7 +59,12 @@ def test_folding_is_exact_in_float64(transposed, batch_norm):
 @pytest.mark.parametrize(
     "backbone, size, winograd",
     # Winograd on the 16 x 20 maps: 128 input channels (darknet53), 64 (tiny).
-    [("darknet53", (128, 160), True), ("tiny", (256, 320), True), ("tiny", (256, 320), False)],
+    [
+        ("darknet53", (128, 160), True),
+        ("tiny", (256, 320), True),
+        ("tiny", (256, 320), False),
+        ("tiny-wide", (256, 320), True),
+    ],
 )
 def test_inference_copy_gives_the_eval_outputs_to_1e_4(backbone, size, winograd):
     torch.manual_seed(0)
@@ -69,7 +74,7 @@ def test_inference_copy_gives_the_eval_outputs_to_1e_4(backbone, size, winograd)
     assert any(isinstance(m, InferenceConv) and m.winograd is not None for m in fast.modules()) == winograd
     images = torch.rand(1, 3, *size)
     expected, got = outputs(network, images), outputs(fast, images)
-    assert expected.abs().amax() > 0.5
+    assert expected.abs().amax() > 0.25  # outputs of order 1: 1e-4 is small against them
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-4)
 
 

@@ -95,6 +95,23 @@ def test_tiny_is_small_and_darknet53_has_the_authors_size():
     assert full(torch.rand(1, 3, 64, 32)).seg_logits.shape == (1, 9, 8, 4)
 
 
+def test_tiny_wide_is_tiny_with_the_last_conv_sets_twice_as_wide():
+    torch.manual_seed(3)
+    tiny, wide = SegPoseNet(6, backbone="tiny"), SegPoseNet(6, backbone="tiny-wide")
+    for stream in ("seg_stream", "reg_stream"):
+        narrow_convs, wide_convs = getattr(tiny, stream).convs, getattr(wide, stream).convs
+        assert [u.conv.out_channels for u in narrow_convs] == [32, 64] * 3
+        assert [u.conv.out_channels for u in wide_convs] == [64, 128] * 3
+        assert wide_convs[0].conv.in_channels == narrow_convs[0].conv.in_channels
+        assert getattr(wide, stream).out.conv.in_channels == 128
+    different = {name for name, p in wide.state_dict().items() if p.shape != tiny.state_dict()[name].shape}
+    assert different and all(".convs." in name or ".out." in name for name in different)
+    assert tiny.encoder.state_dict().keys() == wide.encoder.state_dict().keys()
+    assert round(sum(p.numel() for p in wide.parameters()) / 1e6, 2) == 3.22
+    out = wide.eval()(torch.rand(1, 3, 64, 96))
+    assert out.seg_logits.shape == (1, 7, 8, 12) and out.kp_offsets.shape == (1, 8, 2, 8, 12)
+
+
 @pytest.mark.parametrize(
     "images, match",
     [
@@ -113,10 +130,12 @@ def test_bad_images_are_refused(tiny, images, match):
 
 
 def test_bad_constructor_arguments_are_refused():
-    with pytest.raises(ValueError, match=r"backbone must be one of \['darknet53', 'tiny'\], got 'resnet'"):
+    with pytest.raises(
+        ValueError, match=r"backbone must be one of \['darknet53', 'tiny', 'tiny-wide'\], got 'resnet'"
+    ):
         SegPoseNet(8, backbone="resnet")
     with pytest.raises(ValueError, match="num_objects"):
         SegPoseNet(0)
     with pytest.raises(ValueError, match="num_keypoints"):
         SegPoseNet(8, num_keypoints=2.5)  # type: ignore[arg-type]
-    assert set(BACKBONES) == {"darknet53", "tiny"}
+    assert set(BACKBONES) == {"darknet53", "tiny", "tiny-wide"}
