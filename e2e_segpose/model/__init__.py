@@ -8,8 +8,7 @@
 
 from e2e_segpose.model.authors import load_authors_checkpoint
 from e2e_segpose.model.checkpoint import load_checkpoint, save_checkpoint
-from e2e_segpose.model.darknet import BACKBONE_SPECS
-from e2e_segpose.model.network import INPUT_MULTIPLE, OUTPUT_STRIDE, SegPoseNet
+from e2e_segpose.model.network import BACKBONE_SPECS, INPUT_MULTIPLE, OUTPUT_STRIDE, SegPoseNet
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
 
 BACKBONES = tuple(BACKBONE_SPECS)

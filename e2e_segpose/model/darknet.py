@@ -15,7 +15,7 @@ from torch import nn
 
 from e2e_segpose.model.layers import ConvUnit, DarknetBlock, ResidualBlock, blocks_of
 
-__all__ = ["EncoderSpec", "ENCODERS", "BackboneSpec", "BACKBONE_SPECS", "DarknetStage", "DarknetEncoder"]
+__all__ = ["EncoderSpec", "ENCODERS", "DarknetStage", "DarknetEncoder"]
 
 
 @dataclass(frozen=True)
@@ -39,32 +39,7 @@ ENCODERS: dict[str, EncoderSpec] = {
     # Darknet-53 at a quarter of its widths with 7 residual blocks instead of 23, for CPU training.
     "tiny": EncoderSpec(stem=8, widths=(16, 32, 64, 128, 256), blocks=(1, 1, 2, 2, 1)),
 }
-"""The Darknet encoders."""
-
-
-@dataclass(frozen=True)
-class BackboneSpec:
-    """What a ``SegPoseNet(backbone=...)`` name builds.
-
-    Attributes:
-        encoder: the encoder's widths and depths.
-        head_width: width of the 1x1 units of the decoders' last conv set, on the output grid
-            (:class:`~e2e_segpose.model.decoder.DecoderStream`); ``None`` for Darknet's ``C8 / 2``.
-    """
-
-    encoder: EncoderSpec
-    head_width: int | None = None
-
-
-BACKBONE_SPECS: dict[str, BackboneSpec] = {
-    "darknet53": BackboneSpec(ENCODERS["darknet53"]),
-    "tiny": BackboneSpec(ENCODERS["tiny"]),
-    # tiny with the decoders' last conv set twice as wide (64 / 128 channels for 32 / 64): where
-    # the corners are decided; 1.19x the training step, 1.7 px better keypoints at 48,000 samples
-    # (docs/training.md, "Capacity where the corners are decided").
-    "tiny-wide": BackboneSpec(ENCODERS["tiny"], head_width=64),
-}
-"""The backbones ``SegPoseNet(backbone=...)`` accepts."""
+"""The Darknet encoders (:data:`e2e_segpose.model.network.BACKBONE_SPECS` pairs them with decoder widths)."""
 
 
 class DarknetStage(nn.Module):

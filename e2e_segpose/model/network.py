@@ -10,17 +10,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from e2e_segpose.model.darknet import BACKBONE_SPECS, DarknetEncoder
+from e2e_segpose.model.darknet import ENCODERS, DarknetEncoder, EncoderSpec
 from e2e_segpose.model.decoder import DecoderStream
 from e2e_segpose.model.inference import inference_copy
 from e2e_segpose.model.layers import DarknetBlock
 from e2e_segpose.model.output import SegPoseOutput
 
-__all__ = ["SegPoseNet", "OUTPUT_STRIDE", "INPUT_MULTIPLE", "SEG_FOREGROUND_PRIOR", "split_regression"]
+__all__ = [
+    "SegPoseNet",
+    "BackboneSpec",
+    "BACKBONE_SPECS",
+    "OUTPUT_STRIDE",
+    "INPUT_MULTIPLE",
+    "SEG_FOREGROUND_PRIOR",
+    "split_regression",
+]
 
 OUTPUT_STRIDE = 8
 """Input pixels per grid cell."""
@@ -32,6 +41,31 @@ SEG_FOREGROUND_PRIOR = 0.01
 """Initial total foreground probability of the segmentation head (the focal-loss prior of Lin et al.)."""
 
 _HEAD_INIT_STD = 0.01
+
+
+@dataclass(frozen=True)
+class BackboneSpec:
+    """What a ``SegPoseNet(backbone=...)`` name builds.
+
+    Attributes:
+        encoder: the encoder's widths and depths.
+        head_width: width of the 1x1 units of the decoders' last conv set, on the output grid
+            (:class:`~e2e_segpose.model.decoder.DecoderStream`); ``None`` for Darknet's ``C8 / 2``.
+    """
+
+    encoder: EncoderSpec
+    head_width: int | None = None
+
+
+BACKBONE_SPECS: dict[str, BackboneSpec] = {
+    "darknet53": BackboneSpec(ENCODERS["darknet53"]),
+    "tiny": BackboneSpec(ENCODERS["tiny"]),
+    # tiny with the decoders' last conv set twice as wide (64 / 128 channels for 32 / 64): where
+    # the corners are decided; about 1.2x the training step, 1.7 px better keypoints at 48,000 samples
+    # (docs/training.md, "Capacity where the corners are decided").
+    "tiny-wide": BackboneSpec(ENCODERS["tiny"], head_width=64),
+}
+"""The backbones ``SegPoseNet(backbone=...)`` accepts."""
 
 
 def _check_count(name: str, value: object) -> int:

@@ -22,11 +22,14 @@ from e2e_segpose.train.recipe import load_recipe
 BATCH, HEIGHT, WIDTH, OBJECTS, KEYPOINTS = 8, 256, 320, 6, 8
 
 
-@pytest.mark.parametrize("setting", ["fp32", "bf16+channels_last", "bf16+channels_last+tiny-wide"])
-def test_bench_demo_train_step(benchmark, setting):
+@pytest.mark.parametrize(
+    "setting, backbone",
+    [("fp32", "tiny"), ("bf16+channels_last", "tiny"), ("bf16+channels_last", "tiny-wide")],
+    ids=["fp32", "bf16+channels_last", "bf16+channels_last+tiny-wide"],
+)
+def test_bench_demo_train_step(benchmark, setting, backbone):
     recipe = load_recipe("demo")
     optim = recipe.optim if setting != "fp32" else replace(recipe.optim, precision="fp32", channels_last=False)
-    backbone = "tiny-wide" if setting.endswith("tiny-wide") else recipe.model.backbone
     torch.manual_seed(0)
     model = prepare_model(SegPoseNet(OBJECTS, KEYPOINTS, backbone=backbone).train(), optim)
     optimizer = make_optimizer(model.parameters(), optim)
