@@ -1,6 +1,7 @@
 """The two-stream segmentation-driven pose network and its checkpoints.
 
-- :class:`SegPoseNet` (``backbone="darknet53"``: the authors' network; ``"tiny"``, ``"tiny-wide"``: CPU-sized),
+- :class:`SegPoseNet` (``backbone="darknet53"``: the authors' network; ``"tiny"``, ``"tiny-wide"``,
+  ``"tiny-wide-deep8"``: CPU-sized),
   returning a :class:`SegPoseOutput`.
 - :func:`load_authors_checkpoint`: the authors' released weights in a ``SegPoseNet``.
 - :func:`save_checkpoint` / :func:`load_checkpoint`: this project's checkpoints.

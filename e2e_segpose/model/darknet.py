@@ -38,6 +38,8 @@ ENCODERS: dict[str, EncoderSpec] = {
     "darknet53": EncoderSpec(stem=32, widths=(64, 128, 256, 512, 1024), blocks=(1, 2, 8, 8, 4)),
     # Darknet-53 at a quarter of its widths with 7 residual blocks instead of 23, for CPU training.
     "tiny": EncoderSpec(stem=8, widths=(16, 32, 64, 128, 256), blocks=(1, 1, 2, 2, 1)),
+    # tiny with 4 residual blocks instead of 2 at stride 8, the resolution of the output grid.
+    "tiny-deep8": EncoderSpec(stem=8, widths=(16, 32, 64, 128, 256), blocks=(1, 1, 4, 2, 1)),
 }
 """The Darknet encoders (:data:`e2e_segpose.model.network.BACKBONE_SPECS` pairs them with decoder widths)."""
 

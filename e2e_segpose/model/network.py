@@ -64,6 +64,9 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
     # the corners are decided; about 1.2x the training step, 1.7 px better keypoints at 48,000 samples
     # (docs/training.md, "Capacity where the corners are decided").
     "tiny-wide": BackboneSpec(ENCODERS["tiny"], head_width=64),
+    # tiny-wide with 4 residual blocks at stride 8 in the encoder: about 1.2x the training step of
+    # tiny, 2.4 px better keypoints at 48,000 samples (the same section).
+    "tiny-wide-deep8": BackboneSpec(ENCODERS["tiny-deep8"], head_width=64),
 }
 """The backbones ``SegPoseNet(backbone=...)`` accepts."""
 
@@ -99,8 +102,9 @@ class SegPoseNet(nn.Module):
         num_objects: ``K``, number of object classes (the segmentation has ``K + 1`` channels).
         num_keypoints: ``N``, keypoints per object (8 bounding-box corners in the paper).
         backbone: ``"darknet53"`` (the authors' network, 71.3 M parameters for 8 objects) or
-            ``"tiny"`` (same family, 2.9 M parameters, for CPU training) or ``"tiny-wide"`` (``tiny``
-            with the decoders' last conv set twice as wide, 3.2 M parameters).
+            ``"tiny"`` (same family, 2.9 M parameters, for CPU training), ``"tiny-wide"`` (``tiny``
+            with the decoders' last conv set twice as wide, 3.2 M parameters) or
+            ``"tiny-wide-deep8"`` (``tiny-wide`` with 4 residual blocks at stride 8, 3.3 M).
 
     Attributes:
         num_objects, num_keypoints, backbone: the constructor arguments.

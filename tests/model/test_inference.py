@@ -64,6 +64,7 @@ def test_folding_is_exact_in_float64(transposed, batch_norm):
         ("tiny", (256, 320), True),
         ("tiny", (256, 320), False),
         ("tiny-wide", (256, 320), True),
+        ("tiny-wide-deep8", (256, 320), True),
     ],
 )
 def test_inference_copy_gives_the_eval_outputs_to_1e_4(backbone, size, winograd):

@@ -112,6 +112,19 @@ def test_tiny_wide_is_tiny_with_the_last_conv_sets_twice_as_wide():
     assert out.seg_logits.shape == (1, 7, 8, 12) and out.kp_offsets.shape == (1, 8, 2, 8, 12)
 
 
+def test_tiny_wide_deep8_is_tiny_wide_with_four_residual_blocks_at_stride_8():
+    wide, deep = SegPoseNet(6, backbone="tiny-wide"), SegPoseNet(6, backbone="tiny-wide-deep8")
+    assert [len(stage.blocks) for stage in wide.encoder.stages] == [1, 1, 2, 2, 1]
+    assert [len(stage.blocks) for stage in deep.encoder.stages] == [1, 1, 4, 2, 1]
+    wide_state, deep_state = wide.state_dict(), deep.state_dict()
+    added = deep_state.keys() - wide_state.keys()
+    assert added and all(name.startswith(("encoder.stages.2.blocks.2.", "encoder.stages.2.blocks.3.")) for name in added)
+    assert all(deep_state[name].shape == p.shape for name, p in wide_state.items())
+    assert round(sum(p.numel() for p in deep.parameters()) / 1e6, 2) == 3.27
+    out = deep.eval()(torch.rand(1, 3, 64, 96))
+    assert out.seg_logits.shape == (1, 7, 8, 12) and out.kp_offsets.shape == (1, 8, 2, 8, 12)
+
+
 @pytest.mark.parametrize(
     "images, match",
     [
@@ -131,11 +144,11 @@ def test_bad_images_are_refused(tiny, images, match):
 
 def test_bad_constructor_arguments_are_refused():
     with pytest.raises(
-        ValueError, match=r"backbone must be one of \['darknet53', 'tiny', 'tiny-wide'\], got 'resnet'"
+        ValueError, match=r"backbone must be one of \['darknet53', 'tiny', 'tiny-wide', 'tiny-wide-deep8'\], got 'resnet'"
     ):
         SegPoseNet(8, backbone="resnet")
     with pytest.raises(ValueError, match="num_objects"):
         SegPoseNet(0)
     with pytest.raises(ValueError, match="num_keypoints"):
         SegPoseNet(8, num_keypoints=2.5)  # type: ignore[arg-type]
-    assert set(BACKBONES) == {"darknet53", "tiny", "tiny-wide"}
+    assert set(BACKBONES) == {"darknet53", "tiny", "tiny-wide", "tiny-wide-deep8"}
