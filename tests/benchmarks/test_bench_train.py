@@ -1,10 +1,11 @@
 """CPU training throughput of the demo recipe: one step of the paper's losses, batch 8 at 320x256.
 
 Side by side in one run: the demo recipe's step as it was (float32, default memory layout), as
-it is now (``precision = "bf16"``, ``channels_last = true``), and as it is now with the
-``tiny-wide`` backbone (``bf16+channels_last+tiny-wide``). ``extra_info["images_per_s"]`` is the
-throughput of the median round; the ratio of two medians is a speed-up. Run with ``make
-bench`` (``OMP_NUM_THREADS=1`` pins one core, as when two jobs share the machine).
+it is now (``precision = "bf16"``, ``channels_last = true``), and as it is now with the wider
+backbones (``bf16+channels_last+tiny-wide``, ``bf16+channels_last+tiny-wide-deep8``).
+``extra_info["images_per_s"]`` is the throughput of the median round; the ratio of two medians
+is a speed-up. Run with ``make bench`` (``OMP_NUM_THREADS=1`` pins one core, as when two jobs
+share the machine).
 """
 
 from __future__ import annotations
@@ -24,8 +25,13 @@ BATCH, HEIGHT, WIDTH, OBJECTS, KEYPOINTS = 8, 256, 320, 6, 8
 
 @pytest.mark.parametrize(
     "setting, backbone",
-    [("fp32", "tiny"), ("bf16+channels_last", "tiny"), ("bf16+channels_last", "tiny-wide")],
-    ids=["fp32", "bf16+channels_last", "bf16+channels_last+tiny-wide"],
+    [
+        ("fp32", "tiny"),
+        ("bf16+channels_last", "tiny"),
+        ("bf16+channels_last", "tiny-wide"),
+        ("bf16+channels_last", "tiny-wide-deep8"),
+    ],
+    ids=["fp32", "bf16+channels_last", "bf16+channels_last+tiny-wide", "bf16+channels_last+tiny-wide-deep8"],
 )
 def test_bench_demo_train_step(benchmark, setting, backbone):
     recipe = load_recipe("demo")

@@ -118,7 +118,8 @@ def test_tiny_wide_deep8_is_tiny_wide_with_four_residual_blocks_at_stride_8():
     assert [len(stage.blocks) for stage in deep.encoder.stages] == [1, 1, 4, 2, 1]
     wide_state, deep_state = wide.state_dict(), deep.state_dict()
     added = deep_state.keys() - wide_state.keys()
-    assert added and all(name.startswith(("encoder.stages.2.blocks.2.", "encoder.stages.2.blocks.3.")) for name in added)
+    new_blocks = ("encoder.stages.2.blocks.2.", "encoder.stages.2.blocks.3.")
+    assert added and all(name.startswith(new_blocks) for name in added)
     assert all(deep_state[name].shape == p.shape for name, p in wide_state.items())
     assert round(sum(p.numel() for p in deep.parameters()) / 1e6, 2) == 3.27
     out = deep.eval()(torch.rand(1, 3, 64, 96))
@@ -143,9 +144,8 @@ def test_bad_images_are_refused(tiny, images, match):
 
 
 def test_bad_constructor_arguments_are_refused():
-    with pytest.raises(
-        ValueError, match=r"backbone must be one of \['darknet53', 'tiny', 'tiny-wide', 'tiny-wide-deep8'\], got 'resnet'"
-    ):
+    names = r"\['darknet53', 'tiny', 'tiny-wide', 'tiny-wide-deep8'\]"
+    with pytest.raises(ValueError, match=rf"backbone must be one of {names}, got 'resnet'"):
         SegPoseNet(8, backbone="resnet")
     with pytest.raises(ValueError, match="num_objects"):
         SegPoseNet(0)
