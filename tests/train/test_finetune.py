@@ -9,7 +9,7 @@ from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.train.dataset import TrainingSet, collate
 from e2e_segpose.train.finetune import E2EConfig, PoseTerm, load_e2e_recipe
-from e2e_segpose.train.recipe import RECIPES_DIR
+from e2e_segpose.train.recipe import RECIPES_DIR, load_recipe
 
 
 @pytest.fixture
@@ -65,7 +65,7 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
 
 def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):
     recipe, config = load_e2e_recipe("e2e_demo")
-    assert recipe.model.backbone == "tiny" and config.pose_weight > 0
+    assert recipe.model == load_recipe("demo").model and config.pose_weight > 0  # it fine-tunes demo.pt
     assert load_e2e_recipe("e2e_lmo")[0].model.backbone == "darknet53"
     bad = tmp_path / "bad.toml"
     bad.write_text("[e2e]\npose_wieght = 1.0\n")

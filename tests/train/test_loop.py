@@ -169,20 +169,24 @@ def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_r
 
 def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_path):
     """`make demo` installs train/pretrained/demo.pt under train/recipes/demo.toml: they must agree, and
-    the checkpoint is what `make demo-network` trains: the demo recipe resumed to the epochs it names."""
+    the checkpoint is what `make demo-network` trains: the demo recipe, resumed to the epochs that a
+    `--resume --epochs N` line of the Makefile names, if it has one."""
     import re
     from pathlib import Path
 
     from e2e_segpose.train.recipe import load_recipe
 
     root = Path(__file__).resolve().parents[2]
-    [epochs] = re.findall(r"train demo .*--resume --epochs (\d+)", (root / "Makefile").read_text())
+    target = (root / "Makefile").read_text().split("\ndemo-network:")[1].split("\n\n")[0]
+    assert "demo --out $(DEMO_NET_OUT) --n-train 6000" in target
     demo = load_recipe("demo")
+    resumed = re.findall(r"train demo .*--resume --epochs (\d+)", target)
+    epochs = int(resumed[0]) if resumed else demo.optim.epochs
     installed = install_pretrained(root / "train" / "pretrained" / "demo.pt", tmp_path, demo)
     checkpoint = load_checkpoint(installed)
-    assert checkpoint.recipe.data.canonical_symmetric and checkpoint.network.backbone == "tiny"
-    assert checkpoint.recipe == replace(demo, optim=replace(demo.optim, epochs=int(epochs)))
-    assert len(_rows(tmp_path)) == int(epochs)
+    assert checkpoint.recipe.data.canonical_symmetric and checkpoint.network.backbone == demo.model.backbone
+    assert checkpoint.recipe == replace(demo, optim=replace(demo.optim, epochs=epochs))
+    assert len(_rows(tmp_path)) == epochs
 
 
 def test_resuming_with_another_recipe_is_refused_naming_what_differs(tiny_root, tiny_recipe, tmp_path):

@@ -16,7 +16,7 @@ def test_step_decay_divides_by_ten_at_50_75_90_percent():
 
 
 @pytest.mark.parametrize(
-    "name, epochs, backbone", [("lmo", 300, "darknet53"), ("ycbv", 30, "darknet53"), ("demo", None, "tiny")]
+    "name, epochs, backbone", [("lmo", 300, "darknet53"), ("ycbv", 30, "darknet53"), ("demo", None, "tiny-wide-deep8")]
 )
 def test_shipped_recipes_load(name, epochs, backbone):
     r = load_recipe(name)
