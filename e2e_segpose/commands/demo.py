@@ -1,7 +1,7 @@
 """``segpose demo --out DIR``: the whole paper-faithful pipeline on the embedded objects, on CPU.
 
 1. ``DIR/data``: a synthetic training split and a held-out, heavily occluded test split;
-2. ``DIR/train``: ``SegPoseNet(backbone="tiny")`` trained with the ``demo`` recipe (or, with
+2. ``DIR/train``: the ``demo`` recipe's CPU-sized ``SegPoseNet`` trained with that recipe (or, with
    ``--pretrained CKPT``, that checkpoint of the same recipe installed there instead);
 3. ``DIR/report``: per-object tables for every fusion strategy (with the authors' thresholds,
    and in ``report/relaxed`` with a lower keypoint-confidence threshold), timings, the loss plot
