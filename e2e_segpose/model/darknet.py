@@ -8,7 +8,7 @@ An encoder is a 3x3 stem followed by five stages; each stage halves the resoluti
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -33,13 +33,15 @@ class EncoderSpec:
     blocks: tuple[int, int, int, int, int]
 
 
+# Darknet-53 at a quarter of its widths with 7 residual blocks instead of 23, for CPU training.
+_TINY = EncoderSpec(stem=8, widths=(16, 32, 64, 128, 256), blocks=(1, 1, 2, 2, 1))
+
 ENCODERS: dict[str, EncoderSpec] = {
     # Darknet-53 (YOLOv3), the encoder of the authors' arch-LINEMOD.cfg / arch-YCB.cfg.
     "darknet53": EncoderSpec(stem=32, widths=(64, 128, 256, 512, 1024), blocks=(1, 2, 8, 8, 4)),
-    # Darknet-53 at a quarter of its widths with 7 residual blocks instead of 23, for CPU training.
-    "tiny": EncoderSpec(stem=8, widths=(16, 32, 64, 128, 256), blocks=(1, 1, 2, 2, 1)),
+    "tiny": _TINY,
     # tiny with 4 residual blocks instead of 2 at stride 8, the resolution of the output grid.
-    "tiny-deep8": EncoderSpec(stem=8, widths=(16, 32, 64, 128, 256), blocks=(1, 1, 4, 2, 1)),
+    "tiny-deep8": replace(_TINY, blocks=(1, 1, 4, 2, 1)),
 }
 """The Darknet encoders (:data:`e2e_segpose.model.network.BACKBONE_SPECS` pairs them with decoder widths)."""
 

@@ -61,11 +61,13 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
     "darknet53": BackboneSpec(ENCODERS["darknet53"]),
     "tiny": BackboneSpec(ENCODERS["tiny"]),
     # tiny with the decoders' last conv set twice as wide (64 / 128 channels for 32 / 64): where
-    # the corners are decided; about 1.2x the training step, 1.7 px better keypoints at 48,000 samples
-    # (docs/training.md, "Capacity where the corners are decided").
+    # the corners are decided; 1.18-1.26x the training step (tests/benchmarks/test_bench_train.py),
+    # 1.7 px better keypoints at 48,000 samples (docs/training.md, "Capacity where the corners are
+    # decided").
     "tiny-wide": BackboneSpec(ENCODERS["tiny"], head_width=64),
-    # tiny-wide with 4 residual blocks at stride 8 in the encoder: about 1.2x the training step of
-    # tiny, 2.4 px better keypoints at 48,000 samples (the same section).
+    # tiny-wide with 4 residual blocks at stride 8 in the encoder: 1.21-1.26x the training step of
+    # tiny (the same benchmark), 2.4 px better keypoints at 48,000 samples (the same section); the
+    # demo network.
     "tiny-wide-deep8": BackboneSpec(ENCODERS["tiny-deep8"], head_width=64),
 }
 """The backbones ``SegPoseNet(backbone=...)`` accepts."""

@@ -23,16 +23,15 @@ from e2e_segpose.train.recipe import load_recipe
 BATCH, HEIGHT, WIDTH, OBJECTS, KEYPOINTS = 8, 256, 320, 6, 8
 
 
-@pytest.mark.parametrize(
-    "setting, backbone",
-    [
-        ("fp32", "tiny"),
-        ("bf16+channels_last", "tiny"),
-        ("bf16+channels_last", "tiny-wide"),
-        ("bf16+channels_last", "tiny-wide-deep8"),
-    ],
-    ids=["fp32", "bf16+channels_last", "bf16+channels_last+tiny-wide", "bf16+channels_last+tiny-wide-deep8"],
-)
+CASES = [
+    ("fp32", "tiny"),
+    ("bf16+channels_last", "tiny"),
+    ("bf16+channels_last", "tiny-wide"),
+    ("bf16+channels_last", "tiny-wide-deep8"),
+]
+
+
+@pytest.mark.parametrize("setting, backbone", CASES, ids=[s if b == "tiny" else f"{s}+{b}" for s, b in CASES])
 def test_bench_demo_train_step(benchmark, setting, backbone):
     recipe = load_recipe("demo")
     optim = recipe.optim if setting != "fp32" else replace(recipe.optim, precision="fp32", channels_last=False)
