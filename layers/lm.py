@@ -159,16 +159,15 @@ def _damped_factor(
     """
     diag = gauss_newton.diagonal(dim1=-2, dim2=-1)
     scale = damping[:, None] * torch.maximum(diag, 1e-12 * diag.amax(-1, keepdim=True))
-    damped = torch.cat([hessian, gauss_newton]) + torch.diag_embed(scale).repeat(2, 1, 1)
+    damped = torch.stack([hessian, gauss_newton]) + torch.diag_embed(scale)  # (2, n, 6, 6)
     L, info = torch.linalg.cholesky_ex(damped.detach())
-    n = len(damping)
     factored = info == 0
-    newton = factored[:n]
-    ok = newton | factored[n:]
+    newton = factored[0]
+    ok = newton | factored[1]
     if not torch.is_grad_enabled():
-        return torch.where(newton.view(-1, 1, 1), L[:n], L[n:]), scale, ok
+        return torch.where(newton.view(-1, 1, 1), L[0], L[1]), scale, ok
     eye = torch.eye(6, dtype=L.dtype, device=L.device)
-    chosen = torch.where(newton.view(-1, 1, 1), damped[:n], torch.where(ok.view(-1, 1, 1), damped[n:], eye))
+    chosen = torch.where(newton.view(-1, 1, 1), damped[0], torch.where(ok.view(-1, 1, 1), damped[1], eye))
     return torch.linalg.cholesky_ex(chosen)[0], scale, ok
 
 
