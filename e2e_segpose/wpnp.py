@@ -152,7 +152,7 @@ def refine_estimates(
     kp3d = [keypoints_3d[inst.class_index - 1] for inst in instances]
     R0 = torch.from_numpy(np.stack([e.R for e, _ in estimates]))
     t0 = torch.from_numpy(np.stack([e.t for e, _ in estimates]))
-    with torch.inference_mode():  # no autograd bookkeeping at all: a fifth faster than no_grad
+    with torch.inference_mode():  # only numpy leaves: no autograd bookkeeping (version counters, views)
         result = refine_poses(instances, kp3d, R0, t0, K, dtype=torch.float32)
     R, t = result.R.cpu().double().numpy(), result.t.cpu().double().numpy()
     refined = []

@@ -169,8 +169,8 @@ def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_r
 
 def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_path):
     """`make demo` installs train/pretrained/demo.pt under train/recipes/demo.toml: they must agree, and
-    the checkpoint is what `make demo-network` trains: the demo recipe, resumed to the epochs that a
-    `--resume --epochs N` line of the Makefile names, if it has one."""
+    the checkpoint is what `make demo-network` trains: the demo recipe, resumed to the epochs that its
+    `--resume --epochs N` line names."""
     import re
     from pathlib import Path
 
@@ -180,8 +180,7 @@ def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_
     target = (root / "Makefile").read_text().split("\ndemo-network:")[1].split("\n\n")[0]
     assert "demo --out $(DEMO_NET_OUT) --n-train 6000" in target
     demo = load_recipe("demo")
-    resumed = re.findall(r"train demo .*--resume --epochs (\d+)", target)
-    epochs = int(resumed[0]) if resumed else demo.optim.epochs
+    [epochs] = map(int, re.findall(r"train demo .*--resume --epochs (\d+)", target))
     installed = install_pretrained(root / "train" / "pretrained" / "demo.pt", tmp_path, demo)
     checkpoint = load_checkpoint(installed)
     assert checkpoint.recipe.data.canonical_symmetric and checkpoint.network.backbone == demo.model.backbone
