@@ -20,14 +20,14 @@ are coordinates first, ``(B, k, M)``. Everything after that works on tiny matric
 entry by entry on arrays with the batch last (``(..., B)``): a 4x4 solve is a few dozen
 operations on ``(B,)`` rows (:func:`_solve_augmented`, :func:`_matmul`), far cheaper than a
 batched LAPACK call on ``B`` tiny matrices; fixed linear maps of such entries (Horn's matrix,
-a quaternion's rotation) are one matrix product over all of them. Only the two symmetric
-eigenproblems (the 3x3 principal axes and the 4x4 null space) go to LAPACK.
+a quaternion's rotation) are one matrix product over all of them. The 3x3 principal axes
+have a closed form (:func:`_eigh3`); only the 4x4 null space goes to LAPACK.
 
 The per-point work (the moments and the candidates' reprojection costs) runs in the dtype of
 the inputs, everything after the sums over the points in float64, with no Python loop over
 the batch: float32 inputs, already rounded to float32, give the float64 inputs' start to about
 float32 accuracy. The result is a starting point for Levenberg-Marquardt, not differentiated.
-No input makes it raise: where a matrix handed to an eigen solver is not finite, that
+No input makes it raise: where a covariance or a matrix handed to the eigen solver is not finite, that
 problem's pose is NaN, and a non-positive pivot of a solve gives non-finite values rather than
 an error (the caller checks).
 """
@@ -127,6 +127,45 @@ def _eigvalsh3(A: torch.Tensor) -> torch.Tensor:
     return torch.stack([first, 3 * m - first - last, last])
 
 
+def _eigh3(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigenvalues ``(3, *batch)``, descending, and eigenvectors ``(3, 3, *batch)`` of symmetric ``A (3, 3, *batch)``.
+
+    The eigenvectors are the columns, orthonormal. In closed form, robust to repeated
+    eigenvalues (the scheme of Eberly, "A robust eigensolver for 3x3 symmetric matrices", 2014):
+    of the closed-form eigenvalues (:func:`_eigvalsh3`), the one farther from the middle one is
+    at least half their spread from both others, so its eigenvector is accurate as the largest
+    cross product of two rows of ``A - lambda I``; the other two eigenpairs are those of ``A``
+    restricted to the plane orthogonal to it, a 2x2 symmetric problem solved by one rotation
+    angle. The far eigenvalue is the Rayleigh quotient of its vector; a multiple of the identity
+    gets the standard basis.
+    """
+    batch = A.shape[2:]
+    tiny = torch.finfo(A.dtype).tiny
+    lam = _eigvalsh3(A)
+    first = (lam[0] - lam[1]) >= (lam[1] - lam[2])  # the largest eigenvalue is the far one
+    eye = torch.eye(3, dtype=A.dtype, device=A.device).view((3, 3) + (1,) * len(batch))
+    r0, r1, r2 = (A - torch.where(first, lam[0], lam[2]) * eye).unbind(0)
+    crosses = torch.stack([torch.linalg.cross(a, b, dim=0) for a, b in ((r0, r1), (r0, r2), (r1, r2))])
+    largest, pick = crosses.square().sum(1).max(0)
+    far = crosses.gather(0, pick[None, None].expand((1, 3) + batch))[0] / largest.sqrt().clamp_min(tiny)
+    far = torch.where(largest > 0, far, eye[:, 0])
+    fx, fy, fz = far.unbind(0)
+    zero = torch.zeros_like(fx)
+    u = torch.where(fx.abs() > fy.abs(), torch.stack([-fz, zero, fx]), torch.stack([zero, fz, -fy]))
+    u = u / u.square().sum(0).sqrt().clamp_min(tiny)  # (u, w): an orthonormal basis of the plane orthogonal to far
+    w = torch.linalg.cross(far, u, dim=0)
+    Au, Aw, Af = (_matmul(A, v[:, None])[:, 0] for v in (u, w, far))
+    a, b, c = (u * Au).sum(0), (u * Aw).sum(0), (w * Aw).sum(0)  # the 2x2 problem [[a, b], [b, c]]
+    theta = 0.5 * torch.atan2(2 * b, a - c)
+    high, low = theta.cos() * u + theta.sin() * w, theta.cos() * w - theta.sin() * u
+    middle, radius = 0.5 * (a + c), torch.hypot(0.5 * (a - c), b)
+    pair = [middle + radius, middle - radius]
+    rayleigh = (far * Af).sum(0)
+    values = torch.where(first, torch.stack([rayleigh] + pair), torch.stack(pair + [rayleigh]))
+    vectors = torch.where(first, torch.stack([far, high, low], 1), torch.stack([high, low, far], 1))
+    return values, vectors
+
+
 def _adjugate_table() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Index tables for :func:`_adjugate` of a symmetric 4x4 matrix.
 
@@ -216,9 +255,9 @@ def _control_points(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
         ``(B,)``.
     """
     cov, finite = _finite_or_identity(cov)
-    evals, evecs = torch.linalg.eigh(cov)  # ascending
-    scale = evals.flip(-1).clamp_min(0).sqrt()  # (B, 3), descending
-    axes = evecs.flip(-1)
+    evals, evecs = _eigh3(cov.permute(1, 2, 0))  # descending
+    scale = evals.T.clamp_min(0).sqrt()  # (B, 3)
+    axes = evecs.permute(2, 0, 1)
     coplanar = scale[:, 2] <= PLANAR_RATIO * scale[:, 0]
     kept = torch.cat([torch.ones_like(scale[:, :2]), (~coplanar[:, None]).to(scale.dtype)], -1)
     whiten = axes.transpose(1, 2) * (kept / torch.where(scale > 0, scale, 1.0))[..., None]  # a = whiten (X - c0)

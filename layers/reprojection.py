@@ -121,6 +121,9 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
     ``[X; 1]`` is projected by ``K [R | t]`` (one batched matmul, the map of
     :func:`.camera.project_points`). A pose that puts a weighted point on or behind the camera
     plane (``(K p)_z <= 0``) gets cost ``+inf``; unweighted points there contribute nothing.
+    Where the pose does not require gradient, the projections are turned into weighted
+    residuals in place: the same arithmetic without temporaries of their size, which at
+    ``B = 1024`` problems of 3 candidates and 80 points are megabytes each.
 
     Args:
         problem: ``B`` problems.
@@ -134,14 +137,18 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
     KRt = (problem.K[:, None] if candidates else problem.K) @ pose
     rows = 3 * pose.shape[1] if candidates else 3
     q = torch.bmm(KRt.reshape(B, rows, 4), problem.points).view(pose.shape[:-1] + (M,))  # (B, [C,] 3, M)
-    depth = q[..., 2:, :]
-    front = depth > 0
-    u = q[..., :2, :] / torch.where(front, depth, 1.0)
     pixels, weight, weighted = problem.pixels, problem.weight, problem.weighted
     if candidates:
         pixels, weight, weighted = pixels[:, None], weight[:, None], weighted[:, None]
-    cost = (weight * (u - pixels)).square().sum((-1, -2))
-    return torch.where((weighted > front[..., 0, :]).any(-1), float("inf"), cost)
+    depth = q[..., 2:, :]
+    behind = depth <= 0
+    if q.requires_grad:
+        u = q[..., :2, :] / torch.where(behind, 1.0, depth)
+        cost = (weight * (u - pixels)).square().sum((-1, -2))
+    else:  # the same arithmetic in place: no temporaries of the size of q
+        residual = q[..., :2, :].div_(depth.masked_fill_(behind, 1.0)).sub_(pixels).mul_(weight)
+        cost = residual.square_().sum((-1, -2))
+    return torch.where((weighted & behind[..., 0, :]).any(-1), float("inf"), cost)
 
 
 def quadratic_model(problem: PlanarProblem, pose: torch.Tensor) -> QuadraticModel:

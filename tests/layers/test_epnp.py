@@ -7,7 +7,7 @@ import torch
 
 from e2e_segpose.layers import weighted_pnp
 from e2e_segpose.layers.camera import project_points
-from e2e_segpose.layers.epnp import _eigvalsh3, _rotation, _solve_augmented, weighted_epnp
+from e2e_segpose.layers.epnp import _eigh3, _eigvalsh3, _rotation, _solve_augmented, weighted_epnp
 from e2e_segpose.layers.synthetic import random_pnp_problems
 
 F64 = torch.float64
@@ -40,6 +40,25 @@ def test_closed_form_eigenvalues_and_solve_match_lapack():
     b = torch.randn(50, 4, 2, generator=g, dtype=F64)
     x = _solve_augmented(torch.cat([S, b], -1).permute(1, 2, 0)).permute(2, 0, 1)
     torch.testing.assert_close(x, torch.linalg.solve(S, b))
+
+
+def test_closed_form_eigenvectors_are_orthonormal_eigenpairs_even_for_repeated_eigenvalues():
+    """``_eigh3`` against LAPACK on random covariances, and on the cases a cross product alone would fail."""
+    g = torch.Generator().manual_seed(2)
+    A = torch.randn(400, 3, 3, generator=g, dtype=F64)
+    A = A @ A.transpose(1, 2)
+    Q = torch.linalg.qr(torch.randn(100, 3, 3, generator=g, dtype=F64))[0]
+    spectra = torch.tensor([[1.0, 1.0 + 1e-9, 1e-3], [2.0, 1e-8, 1e-8], [1.0, 0.5, 0.0], [3.0, 3.0, 3.0]], dtype=F64)
+    rotated = Q[:, None] @ torch.diag_embed(spectra) @ Q[:, None].transpose(-1, -2)  # (100, 4, 3, 3)
+    exact = torch.stack([2 * torch.eye(3, dtype=F64), torch.zeros(3, 3, dtype=F64), torch.diag(spectra[2])])
+    A = torch.cat([A, rotated.flatten(0, 1), exact])
+    values, vectors = (v.movedim(-1, 0) for v in _eigh3(A.permute(1, 2, 0)))  # (n, 3), (n, 3, 3)
+    scale = torch.linalg.matrix_norm(A).clamp_min(1.0)[:, None]
+    torch.testing.assert_close(values / scale, torch.linalg.eigvalsh(A).flip(-1) / scale, rtol=0, atol=1e-14)
+    eye = torch.eye(3, dtype=F64).expand_as(A)
+    torch.testing.assert_close(vectors.transpose(1, 2) @ vectors, eye, rtol=0, atol=1e-14)
+    residual = torch.linalg.vector_norm(A @ vectors - vectors * values[:, None], dim=1) / scale
+    assert residual.max() < 1e-14
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])

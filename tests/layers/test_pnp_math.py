@@ -78,6 +78,21 @@ def test_weighted_cost_matches_the_camera_projection_at_several_poses_per_proble
     torch.testing.assert_close(candidates[:, 1], weighted_cost(problem, pose_matrix(R, shifted)), rtol=1e-13, atol=0)
 
 
+def test_weighted_cost_without_gradient_computes_in_place_the_same_values_and_leaves_the_inputs_alone():
+    x3d, x2d, w, K, R, t = _general_problem()
+    problem = planar(PnPProblem(x3d, x2d, w, K))
+    poses = pose_matrix(torch.stack([R, R], 1), torch.stack([t, t + torch.tensor([0.0, 0.0, -5.0], dtype=F64)], 1))
+    inputs = [v.clone() for v in (*problem, poses)]
+    graded = poses.clone().requires_grad_()
+    with_grad = weighted_cost(problem, graded)
+    torch.testing.assert_close(weighted_cost(problem, poses), with_grad.detach(), rtol=1e-14, atol=0)
+    assert torch.isinf(with_grad[:, 1]).all()  # every point behind the camera in the second pose
+    for before, after in zip(inputs, (*problem, poses)):
+        assert torch.equal(before, after)
+    with_grad[:, 0].sum().backward()
+    assert torch.isfinite(graded.grad).all() and graded.grad[:, 1].abs().sum() == 0
+
+
 def test_weighted_cost_is_infinite_when_a_weighted_point_is_behind_the_camera():
     x3d = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, -2.0], [0.0, 0.0, -1.0]]], dtype=F64)
     K, R = torch.eye(3, dtype=F64)[None], torch.eye(3, dtype=F64)[None]
