@@ -137,10 +137,13 @@ def _eigh3(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     cross product of two rows of ``A - lambda I``; the other two eigenpairs are those of ``A``
     restricted to the plane orthogonal to it, a 2x2 symmetric problem solved by one rotation
     angle. The far eigenvalue is the Rayleigh quotient of its vector; a multiple of the identity
-    gets the standard basis.
+    gets the standard basis. ``A`` is first scaled to a largest entry of 1 (no overflow or
+    underflow in the products).
     """
     batch = A.shape[2:]
     tiny = torch.finfo(A.dtype).tiny
+    norm = A.abs().amax((0, 1)).clamp_min(tiny)
+    A = A / norm
     lam = _eigvalsh3(A)
     first = (lam[0] - lam[1]) >= (lam[1] - lam[2])  # the largest eigenvalue is the far one
     eye = torch.eye(3, dtype=A.dtype, device=A.device).view((3, 3) + (1,) * len(batch))
@@ -161,7 +164,7 @@ def _eigh3(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     middle, radius = 0.5 * (a + c), torch.hypot(0.5 * (a - c), b)
     pair = [middle + radius, middle - radius]
     rayleigh = (far * Af).sum(0)
-    values = torch.where(first, torch.stack([rayleigh] + pair), torch.stack(pair + [rayleigh]))
+    values = norm * torch.where(first, torch.stack([rayleigh] + pair), torch.stack(pair + [rayleigh]))
     vectors = torch.where(first, torch.stack([far, high, low], 1), torch.stack([high, low, far], 1))
     return values, vectors
 

@@ -51,9 +51,9 @@ def test_closed_form_eigenvectors_are_orthonormal_eigenpairs_even_for_repeated_e
     spectra = torch.tensor([[1.0, 1.0 + 1e-9, 1e-3], [2.0, 1e-8, 1e-8], [1.0, 0.5, 0.0], [3.0, 3.0, 3.0]], dtype=F64)
     rotated = Q[:, None] @ torch.diag_embed(spectra) @ Q[:, None].transpose(-1, -2)  # (100, 4, 3, 3)
     exact = torch.stack([2 * torch.eye(3, dtype=F64), torch.zeros(3, 3, dtype=F64), torch.diag(spectra[2])])
-    A = torch.cat([A, rotated.flatten(0, 1), exact])
+    A = torch.cat([A, rotated.flatten(0, 1), exact, 1e150 * A[:50], 1e-150 * A[:50]])
     values, vectors = (v.movedim(-1, 0) for v in _eigh3(A.permute(1, 2, 0)))  # (n, 3), (n, 3, 3)
-    scale = torch.linalg.matrix_norm(A).clamp_min(1.0)[:, None]
+    scale = torch.linalg.matrix_norm(A).clamp_min(1e-300)[:, None]
     torch.testing.assert_close(values / scale, torch.linalg.eigvalsh(A).flip(-1) / scale, rtol=0, atol=1e-14)
     eye = torch.eye(3, dtype=F64).expand_as(A)
     torch.testing.assert_close(vectors.transpose(1, 2) @ vectors, eye, rtol=0, atol=1e-14)
