@@ -27,9 +27,9 @@ The per-point work (the moments and the candidates' reprojection costs) runs in 
 the inputs, everything after the sums over the points in float64, with no Python loop over
 the batch: float32 inputs, already rounded to float32, give the float64 inputs' start to about
 float32 accuracy. The result is a starting point for Levenberg-Marquardt, not differentiated.
-No input makes it raise: where a covariance or a matrix handed to the eigen solver is not finite, that
-problem's pose is NaN, and a non-positive pivot of a solve gives non-finite values rather than
-an error (the caller checks).
+No input makes it raise: where the covariance or the matrix handed to the eigen solver is not
+finite, that problem's pose is NaN, and a non-positive pivot of a solve gives non-finite values
+rather than an error (the caller checks).
 """
 
 from __future__ import annotations

@@ -121,9 +121,9 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
     ``[X; 1]`` is projected by ``K [R | t]`` (one batched matmul, the map of
     :func:`.camera.project_points`). A pose that puts a weighted point on or behind the camera
     plane (``(K p)_z <= 0``) gets cost ``+inf``; unweighted points there contribute nothing.
-    Where the pose does not require gradient, the projections are turned into weighted
-    residuals in place: the same arithmetic without temporaries of their size, which at
-    ``B = 1024`` problems of 3 candidates and 80 points are megabytes each.
+    Where no input requires gradient, the projections are turned into weighted residuals in
+    place: the same arithmetic without temporaries of their size, which at ``B = 1024``
+    problems of 3 candidates and 80 points are megabytes each.
 
     Args:
         problem: ``B`` problems.
@@ -141,7 +141,7 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
     if candidates:
         pixels, weight, weighted = pixels[:, None], weight[:, None], weighted[:, None]
     depth = q[..., 2:, :]
-    behind = depth <= 0
+    behind = ~(depth > 0)  # NaN depths count as behind
     if q.requires_grad:
         u = q[..., :2, :] / torch.where(behind, 1.0, depth)
         cost = (weight * (u - pixels)).square().sum((-1, -2))

@@ -102,6 +102,8 @@ def test_weighted_cost_is_infinite_when_a_weighted_point_is_behind_the_camera():
     for weights in (w, w * torch.tensor([1.0, 0.0, 1.0], dtype=F64)[:, None]):
         problem = planar(PnPProblem(x3d, x2d, weights, K))
         assert torch.isinf(weighted_cost(problem, pose_matrix(R, t))).all()
+        assert torch.isinf(weighted_cost(problem, pose_matrix(R, t).requires_grad_())).all()
+        assert torch.isinf(weighted_cost(problem, pose_matrix(R, torch.full_like(t, float("nan"))))).all()
         assert torch.isinf(quadratic_model(problem, pose_matrix(R, t)).cost).all()
     w[:, 1:] = 0  # the points behind no longer count, and nothing is NaN
     model = quadratic_model(planar(PnPProblem(x3d, x2d, w, K)), pose_matrix(R, t))
