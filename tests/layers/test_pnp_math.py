@@ -89,8 +89,10 @@ def test_weighted_cost_without_gradient_computes_in_place_the_same_values_and_le
     assert torch.isinf(with_grad[:, 1]).all()  # every point behind the camera in the second pose
     for before, after in zip(inputs, (*problem, poses)):
         assert torch.equal(before, after)
-    with_grad[:, 0].sum().backward()
-    assert torch.isfinite(graded.grad).all() and graded.grad[:, 1].abs().sum() == 0
+    with_grad[:, 0].sum().backward()  # the differentiable path's gradient is the camera projection's
+    reference = graded.detach()[:, 0].requires_grad_()
+    (w * (project_points(x3d, K, reference[..., :3], reference[..., 3]) - x2d)).square().sum().backward()
+    torch.testing.assert_close(graded.grad[:, 0], reference.grad, rtol=1e-10, atol=0)
 
 
 def test_weighted_cost_is_infinite_when_a_weighted_point_is_behind_the_camera():
