@@ -535,7 +535,7 @@ def _moments(
     B, M = x3d.shape[:2]
     h = x3d.new_empty(B, 10, M)  # [1, X - c0, (X - c0)_k (X - c0)_l]
     data = x3d.new_empty(B, 8, M)  # pixels, then the six weightings
-    h[:, 0] = 1.0
+    h[:, 0].fill_(1.0)
     points, pixels, pw, w2 = h[:, 1:4], data[:, :2], data[:, 2], data[:, 3:5]
     for values, rows in ((x3d, points), (x2d, pixels), (weight, w2)):
         rows.copy_(values.transpose(1, 2))
