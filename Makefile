@@ -33,14 +33,15 @@ PRETRAINED ?= train/pretrained/demo.pt
 demo: $(STAMP)
 	$(BIN)/segpose demo --out $(DEMO_OUT) $(if $(wildcard $(PRETRAINED)),--pretrained $(PRETRAINED))
 
-# Reproduces train/pretrained/demo.pt from scratch (about 4 h on one core here; resumable: re-run
+# Reproduces train/pretrained/demo.pt from scratch (about 8 h on one core here; resumable: re-run
 # the same command): the demo recipe's 24 epochs on 6000 images, then the same run resumed to 50
-# epochs, a warm restart with a second decay (docs/training.md).
+# epochs and then to 100, two warm restarts, each with its own decays (docs/training.md).
 DEMO_NET_OUT ?= demo_network
 
 demo-network: $(STAMP)
 	$(BIN)/segpose --threads 1 demo --out $(DEMO_NET_OUT) --n-train 6000
 	$(BIN)/segpose --threads 1 train demo --data $(DEMO_NET_OUT)/data --out $(DEMO_NET_OUT)/train --resume --epochs 50
+	$(BIN)/segpose --threads 1 train demo --data $(DEMO_NET_OUT)/data --out $(DEMO_NET_OUT)/train --resume --epochs 100
 	$(BIN)/segpose export $(DEMO_NET_OUT)/train/checkpoint.pt $(DEMO_NET_OUT)/demo.pt
 
 # Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md,

@@ -170,7 +170,7 @@ def test_bf16_channels_last_forward_matches_float32_and_trains(tiny_root, tiny_r
 def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_path):
     """`make demo` installs train/pretrained/demo.pt under train/recipes/demo.toml: they must agree, and
     the checkpoint is what `make demo-network` trains: the demo recipe, resumed to the epochs that its
-    `--resume --epochs N` line names."""
+    last `--resume --epochs N` line names (each line resumes the run to more epochs than the last)."""
     import re
     from pathlib import Path
 
@@ -180,7 +180,9 @@ def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_
     target = (root / "Makefile").read_text().split("\ndemo-network:")[1].split("\n\n")[0]
     assert "demo --out $(DEMO_NET_OUT) --n-train 6000" in target
     demo = load_recipe("demo")
-    [epochs] = map(int, re.findall(r"train demo .*--resume --epochs (\d+)", target))
+    stages = [int(n) for n in re.findall(r"train demo .*--resume --epochs (\d+)", target)]
+    assert stages and stages == sorted(set(stages)) and stages[0] > demo.optim.epochs, stages
+    epochs = stages[-1]
     installed = install_pretrained(root / "train" / "pretrained" / "demo.pt", tmp_path, demo)
     checkpoint = load_checkpoint(installed)
     assert checkpoint.recipe.data.canonical_symmetric and checkpoint.network.backbone == demo.model.backbone
