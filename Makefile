@@ -33,7 +33,7 @@ PRETRAINED ?= train/pretrained/demo.pt
 demo: $(STAMP)
 	$(BIN)/segpose demo --out $(DEMO_OUT) $(if $(wildcard $(PRETRAINED)),--pretrained $(PRETRAINED))
 
-# Reproduces train/pretrained/demo.pt from scratch (about 8 h on one core here; resumable: re-run
+# Reproduces train/pretrained/demo.pt from scratch (about 9 h on one core here; resumable: re-run
 # the same command): the demo recipe's 24 epochs on 6000 images, then the same run resumed to 50
 # epochs and then to 100, two warm restarts, each with its own decays (docs/training.md).
 DEMO_NET_OUT ?= demo_network
