@@ -7,6 +7,7 @@ those listed before it:
 
 - ``types``: ``PnPProblem`` (a batch of sanitised problems), ``SolverOptions``, ``Solution``
   and the ``Solver`` signature every backend has, ``PnPResult``;
+- ``robust``: ``RobustKernel``, the Huber and Cauchy kernels and the adaptive threshold;
 - ``camera``: ``transform_points``, ``project``, ``project_points`` (pinhole, OpenCV axes);
 - ``so3``: ``axis_angle_to_rotation_matrix``, the exponential map;
 - ``reprojection``: the weighted reprojection objective: residuals, Jacobians, exact Hessian,
@@ -21,6 +22,7 @@ those listed before it:
 """
 
 from .pnp import BACKENDS, WeightedPnP, weighted_pnp
+from .robust import RobustKernel
 from .types import PnPProblem, PnPResult
 
-__all__ = ["BACKENDS", "PnPProblem", "PnPResult", "WeightedPnP", "weighted_pnp"]
+__all__ = ["BACKENDS", "PnPProblem", "PnPResult", "RobustKernel", "WeightedPnP", "weighted_pnp"]

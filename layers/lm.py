@@ -90,8 +90,9 @@ def levenberg_marquardt(
     max_iters: int,
     tol: float,
     check_every: int | None = None,
+    kernel: str = "l2",
 ) -> LMResult:
-    """Minimise ``sum w^2 ||proj(K, R X + t) - x2d||^2`` per problem from ``pose``.
+    """Minimise ``sum w^2 ||proj(K, R X + t) - x2d||^2`` (or its robust ``kernel``) per problem from ``pose``.
 
     Args:
         problem: the problems, ``B`` of them (:func:`~.reprojection.planar`).
@@ -101,8 +102,9 @@ def levenberg_marquardt(
         tol: step tolerance (scale-free, see the module docstring).
         check_every: iterations between two reads of the active problems by the host; ``None``
             for 1 on the CPU and :data:`CHECK_EVERY` elsewhere. It changes no result.
+        kernel: a name in :data:`.robust.KERNELS`, at unit threshold.
     """
-    model = quadratic_model(problem, pose)
+    model = quadratic_model(problem, pose, kernel)
     with torch.no_grad():
         distance = point_distance(problem, pose)
         active = active & torch.isfinite(model.cost)
@@ -124,7 +126,7 @@ def levenberg_marquardt(
                 state = state.select(keep)
                 problem = PlanarProblem(*(v.index_select(0, keep) for v in problem))
                 distance = distance.index_select(0, keep)
-        state = _iterate(problem, state, distance, tol, check)
+        state = _iterate(problem, state, distance, tol, check, kernel)
     result = result.written(rows, state)
     return LMResult(result.pose, result.converged, QuadraticModel(*result[1:5]))
 
@@ -141,7 +143,9 @@ def solve_native(
     unroll = options.backward == "unroll"
     problem = problem if unroll else problem.detach()
     with torch.set_grad_enabled(unroll and torch.is_grad_enabled()):
-        lm = levenberg_marquardt(planar(problem), pose_matrix(R, t), active, options.max_iters, options.tol)
+        lm = levenberg_marquardt(
+            planar(problem), pose_matrix(R, t), active, options.max_iters, options.tol, kernel=options.kernel
+        )
     return Solution(lm.pose[..., :3], lm.pose[..., 3], lm.converged, differentiable=unroll, model=lm.model)
 
 
@@ -171,7 +175,9 @@ def _damped_factor(
     return torch.linalg.cholesky_ex(chosen)[0], scale, ok
 
 
-def _iterate(problem: PlanarProblem, s: _State, distance: torch.Tensor, tol: float, check: bool) -> _State:
+def _iterate(
+    problem: PlanarProblem, s: _State, distance: torch.Tensor, tol: float, check: bool, kernel: str
+) -> _State:
     """One damped Newton (or Gauss-Newton) step with Nielsen's damping update, for the active problems of ``s``.
 
     A problem whose step is below ``tol``, or predicts a decrease below the rounding error of
@@ -190,7 +196,7 @@ def _iterate(problem: PlanarProblem, s: _State, distance: torch.Tensor, tol: flo
     if check and not bool(moving.any()):
         return s._replace(active=moving, converged=s.converged | stop)
     pose = retract(s.pose, step)
-    trial = quadratic_model(problem, pose)
+    trial = quadratic_model(problem, pose, kernel)
     with torch.no_grad():
         accept = moving & ok & (trial.cost < s.cost)
         gain = (s.cost - trial.cost) / predicted.clamp_min(tiny)

@@ -6,7 +6,9 @@ the forward pass runs batched Levenberg-Marquardt (:mod:`.lm`) from a weighted E
 implicit function theorem with the exact Hessian (:mod:`.reprojection`), or unrolls the
 iterations. The solvers are the :data:`BACKENDS` table's entries, all of the
 :data:`~.types.Solver` signature: ``"native"`` (:func:`.lm.solve_native`) and ``"theseus"``
-(:func:`.theseus_backend.solve_theseus`, an independent reference).
+(:func:`.theseus_backend.solve_theseus`, an independent reference). A robust kernel
+(:class:`.robust.RobustKernel`, native backend) replaces the squared residuals; its threshold
+is folded into the weights (:mod:`.robust`), so the solvers see a unit threshold.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from torch import nn
 from .epnp import weighted_epnp
 from .lm import solve_native
 from .reprojection import planar, point_distance, pose_matrix, quadratic_model, retract, step_size, weighted_cost
+from .robust import RobustKernel, adaptive_threshold
 from .theseus_backend import solve_theseus
 from .types import PnPProblem, PnPResult, Solution, Solver, SolverOptions
 
@@ -45,6 +48,8 @@ class _Prepared(NamedTuple):
         R_init, t_init: starting poses ``(B, 3, 3)``, ``(B, 3)``, detached.
         pose_fallback: ``[R | t]`` ``(B, 3, 4)`` returned for degenerate problems.
         residual_count: number of weighted residuals per problem ``(B,)``.
+        threshold: the robust kernel's ``delta`` ``(B,)`` (differentiable when adaptive), by
+            which ``problem``'s weights are divided; ``None`` for least squares.
     """
 
     problem: PnPProblem
@@ -53,6 +58,7 @@ class _Prepared(NamedTuple):
     t_init: torch.Tensor
     pose_fallback: torch.Tensor
     residual_count: torch.Tensor
+    threshold: Optional[torch.Tensor]
 
 
 def default_tol(dtype: torch.dtype) -> float:
@@ -205,8 +211,21 @@ def _epnp_start(
     return R_other.index_copy(0, rows, R), t_other.index_copy(0, rows, t)
 
 
-def _prepare(raw: PnPProblem, R0: torch.Tensor | None, t0: torch.Tensor | None) -> _Prepared:
-    """Detect degenerate problems, sanitise the inputs and compute the starting poses."""
+def _robust_threshold(problem: PnPProblem, robust: RobustKernel) -> torch.Tensor:
+    """The kernel's ``delta`` ``(B,)`` for each problem: fixed, or :func:`.robust.adaptive_threshold`."""
+    if robust.adaptive:
+        return adaptive_threshold(problem.x2d, problem.weight, robust.threshold)
+    return torch.full_like(problem.weight[:, 0, 0], robust.threshold)
+
+
+def _prepare(
+    raw: PnPProblem, R0: torch.Tensor | None, t0: torch.Tensor | None, robust: RobustKernel | None
+) -> _Prepared:
+    """Detect degenerate problems, sanitise the inputs and compute the starting poses.
+
+    With a ``robust`` kernel, a problem whose threshold is not positive and finite (an adaptive
+    one without spread) is degenerate, and the weights are divided by the threshold.
+    """
     R_dummy, t_dummy = _identity_pose(raw.x3d.shape[0], raw.x3d)
     with torch.no_grad():
         finite = _finite(*raw)
@@ -227,12 +246,25 @@ def _prepare(raw: PnPProblem, R0: torch.Tensor | None, t0: torch.Tensor | None) 
         R_init = torch.where(valid[:, None, None], R_init, R_dummy)
         t_init = torch.where(valid[:, None], t_init, t_dummy)
     problem = _drop_points(_replace_degenerate(problem, valid), front | ~valid[:, None])
+    threshold = None
+    if robust is not None:
+        threshold = _robust_threshold(problem, robust)
+        with torch.no_grad():
+            spread = valid & torch.isfinite(threshold) & (threshold > math.sqrt(torch.finfo(threshold.dtype).tiny))
+        if not bool((spread == valid).all()):
+            valid = spread
+            problem = _replace_degenerate(problem, valid)
+            R_init = torch.where(valid[:, None, None], R_init, R_dummy)
+            t_init = torch.where(valid[:, None], t_init, t_dummy)
+            threshold = _robust_threshold(problem, robust)
+        threshold = torch.where(valid, threshold, 1.0)
+        problem = problem._replace(weight=problem.weight / threshold[:, None, None])
     fallback = pose_matrix(R_dummy, t_dummy)
     if R0 is not None:
         fallback = torch.where(finite_start[:, None, None], pose_matrix(R0, t0).detach(), fallback)
     weight = problem.weight.detach()
     residual_count = (_usable_points(weight)[..., None] & (weight != 0)).sum((1, 2))
-    return _Prepared(problem, valid, R_init, t_init, fallback, residual_count)
+    return _Prepared(problem, valid, R_init, t_init, fallback, residual_count, threshold)
 
 
 # ----------------------------------------------------------------------------- solve and differentiate
@@ -282,7 +314,7 @@ def _covariance(A: torch.Tensor, cost: torch.Tensor, residual_count: torch.Tenso
     return torch.where(ok[:, None, None], variance[:, None, None] * inv, torch.zeros_like(A))
 
 
-def _finalise(prep: _Prepared, solution: Solution, tol: float) -> PnPResult:
+def _finalise(prep: _Prepared, solution: Solution, tol: float, kernel: str) -> PnPResult:
     """Check the optimum, attach the gradients and assemble the result.
 
     Unless the ``solution`` carries its own gradient, the returned pose is
@@ -290,12 +322,14 @@ def _finalise(prep: _Prepared, solution: Solution, tol: float) -> PnPResult:
     constant and ``g`` the objective's gradient as a function of the inputs: its value is one
     Newton step from the optimum and its derivative is exactly the implicit-function-theorem
     derivative ``-H^-1 dg/dinputs``. The model at ``(R, t)`` is the solver's when it has one.
+    With a robust ``kernel`` the cost is scaled back by ``delta^2``; the covariance needs no
+    scaling (``cost / delta^2`` times ``(A / delta^2)^-1`` is ``cost A^-1``).
     """
     problem, pose = prep.problem, pose_matrix(solution.R, solution.t)
     needs_grad = torch.is_grad_enabled() and any(v.requires_grad for v in problem)
     with torch.no_grad():
         fixed = planar(problem.detach())
-        model_cost, g, A, H = (v.detach() for v in solution.model or quadratic_model(fixed, pose))
+        model_cost, g, A, H = (v.detach() for v in solution.model or quadratic_model(fixed, pose, kernel))
         valid = prep.valid & torch.isfinite(model_cost)  # an overflowing cost is degenerate too
         newton = _Newton.of(H, A)
         step = newton.step(g)
@@ -304,13 +338,15 @@ def _finalise(prep: _Prepared, solution: Solution, tol: float) -> PnPResult:
     graded = planar(problem.where(converged, problem.detach())) if needs_grad else fixed
     if not solution.differentiable:
         if needs_grad:
-            step = newton.step(quadratic_model(graded, pose.detach()).gradient)
+            step = newton.step(quadratic_model(graded, pose.detach(), kernel).gradient)
         pose = retract(pose.detach(), torch.where(converged[:, None], step, 0.0))
     else:
         pose = torch.where(converged[:, None, None], pose, pose.detach())
     pose = torch.where(valid[:, None, None], pose, prep.pose_fallback)
-    cost = torch.where(valid, weighted_cost(graded, pose), 0.0)
+    cost = torch.where(valid, weighted_cost(graded, pose, kernel), 0.0)
     covariance = _covariance(A, cost.detach(), prep.residual_count, converged)
+    if prep.threshold is not None:
+        cost = cost * torch.where(converged, prep.threshold, prep.threshold.detach()).square()
     return PnPResult(pose[..., :3].contiguous(), pose[..., 3].contiguous(), cost, converged, covariance)
 
 
@@ -326,10 +362,12 @@ def weighted_pnp(
     backward: str = "implicit",
     max_iters: int = 50,
     tol: float | None = None,
+    robust: RobustKernel | None = None,
 ) -> PnPResult:
     """Solve a batch of weighted PnP problems, differentiably.
 
-    Minimises ``sum_m w_m^2 ||proj(K, R x3d_m + t) - x2d_m||^2`` over ``(R, t)`` per problem.
+    Minimises ``sum_m w_m^2 ||proj(K, R x3d_m + t) - x2d_m||^2`` over ``(R, t)`` per problem, or
+    with a ``robust`` kernel ``sum_m rho_delta(w_m^2 ||proj(K, R x3d_m + t) - x2d_m||^2)``.
 
     Args:
         x3d: object points ``(B, M, 3)`` (float32 or float64; every input shares dtype and device).
@@ -348,6 +386,10 @@ def weighted_pnp(
             theseus' own for ``"theseus"``) or ``"unroll"`` (differentiate the iterations).
         max_iters: Levenberg-Marquardt iteration cap.
         tol: scale-free step tolerance; ``None`` for :func:`default_tol` of the dtype.
+        robust: a :class:`~.robust.RobustKernel` (Huber or Cauchy, a fixed threshold in
+            weighted pixels or one relative to each problem's scale), or ``None`` for least
+            squares; ``"native"`` backend only. An adaptive threshold that comes out 0 (all
+            weighted pixels in one place) makes the problem degenerate.
 
     Returns:
         :class:`PnPResult`. Degenerate problems (fewer than 4 usable correspondences, coincident
@@ -361,17 +403,24 @@ def weighted_pnp(
         ValueError: on a wrong shape, dtype, device or option, or no correspondence (``M = 0``),
             naming the argument.
     """
-    _check_options(backend, backward, max_iters, tol)
+    _check_options(backend, backward, max_iters, tol, robust)
     x3d, x2d, weight, K, R0, t0 = _check_inputs(x3d, x2d, weight, K, R0, t0)
     tol = default_tol(x3d.dtype) if tol is None else float(tol)
-    prep = _prepare(PnPProblem(x3d, x2d, weight, K), R0, t0)
-    options = SolverOptions(backward, max_iters, tol)
+    prep = _prepare(PnPProblem(x3d, x2d, weight, K), R0, t0, robust)
+    kernel = "l2" if robust is None else robust.kind
+    options = SolverOptions(backward, max_iters, tol, kernel)
     solution = BACKENDS[backend](prep.problem, prep.R_init, prep.t_init, prep.valid, options)
-    return _finalise(prep, solution, tol)
+    return _finalise(prep, solution, tol, kernel)
 
 
-def _check_options(backend: str, backward: str, max_iters: int, tol: float | None) -> None:
+def _check_options(
+    backend: str, backward: str, max_iters: int, tol: float | None, robust: RobustKernel | None = None
+) -> None:
     """Raise ``ValueError`` naming the option that is out of range."""
+    if robust is not None and not isinstance(robust, RobustKernel):
+        raise ValueError(f"robust must be a RobustKernel or None, got {type(robust).__name__}")
+    if robust is not None and backend != "native":
+        raise ValueError(f"robust kernels are solved by the 'native' backend only, got backend {backend!r}")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {backend!r}")
     if backward not in BACKWARD_MODES:
@@ -390,14 +439,21 @@ class WeightedPnP(nn.Module):
         backward: ``"implicit"`` or ``"unroll"``.
         max_iters: Levenberg-Marquardt iteration cap.
         tol: scale-free step tolerance (``None``: per-dtype default).
+        robust: a :class:`~.robust.RobustKernel`, or ``None`` for least squares.
     """
 
     def __init__(
-        self, backend: str = "native", max_iters: int = 50, tol: float | None = None, backward: str = "implicit"
+        self,
+        backend: str = "native",
+        max_iters: int = 50,
+        tol: float | None = None,
+        backward: str = "implicit",
+        robust: RobustKernel | None = None,
     ):
         super().__init__()
-        _check_options(backend, backward, max_iters, tol)
+        _check_options(backend, backward, max_iters, tol, robust)
         self.backend, self.backward, self.max_iters, self.tol = backend, backward, max_iters, tol
+        self.robust = robust
 
     def forward(
         self,
@@ -410,7 +466,8 @@ class WeightedPnP(nn.Module):
     ) -> PnPResult:
         """See :func:`weighted_pnp`."""
         options = {"backend": self.backend, "backward": self.backward, "max_iters": self.max_iters, "tol": self.tol}
-        return weighted_pnp(x3d, x2d, weight, K, R0, t0, **options)
+        return weighted_pnp(x3d, x2d, weight, K, R0, t0, **options, robust=self.robust)
 
     def extra_repr(self) -> str:
-        return f"backend={self.backend!r}, backward={self.backward!r}, max_iters={self.max_iters}, tol={self.tol}"
+        options = f"backend={self.backend!r}, backward={self.backward!r}, max_iters={self.max_iters}, tol={self.tol}"
+        return options if self.robust is None else f"{options}, robust={self.robust}"

@@ -19,6 +19,17 @@ it (the second-order term of ``Exp(omega) p``). The objective's gradient and Hes
 layer are ``g = sum w^2 r J`` and ``H = sum w^2 (J J^T + r d^2u)`` (both halved; the factor 2 of
 ``f`` cancels in every use).
 
+With a robust kernel (:mod:`.robust`, unit threshold: the layer folds the threshold into the
+weights) the objective is ``sum_m rho(s_m)``, ``s_m = sum_c w_mc^2 r_mc^2``. With ``g_m =
+sum_c w_mc^2 r_mc J_mc`` and ``H_m`` its point's least-squares Hessian, half its gradient and
+Hessian are
+
+    g = sum_m rho'(s_m) g_m,      H = sum_m ( rho'(s_m) H_m + 2 rho''(s_m) g_m g_m^T ),
+
+and the Gauss-Newton matrix is ``A = sum_m rho'(s_m) sum_c w_mc^2 J_mc J_mc^T`` (iteratively
+reweighted least squares; positive semi-definite, as ``rho' > 0``). ``rho'' <= 0``, so ``H``
+may be indefinite away from the optimum: Levenberg-Marquardt then takes ``A``.
+
 Layout: the solvers take a batch *planar* (:class:`PlanarProblem`, coordinates first,
 ``(B, k, M)``; :func:`planar` converts once per solve), so every per-point operation runs over
 contiguous rows of ``M`` values and every sum over the points is a batched matrix product;
@@ -32,6 +43,7 @@ from typing import NamedTuple
 
 import torch
 
+from .robust import unit_kernel
 from .types import PnPProblem, QuadraticModel
 
 __all__ = [
@@ -115,7 +127,7 @@ def _cross(
     ]
 
 
-def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
+def weighted_cost(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l2") -> torch.Tensor:
     """The objective ``sum w^2 ||proj(K, R X + t) - x2d||^2`` at one or several poses per problem.
 
     ``[X; 1]`` is projected by ``K [R | t]`` (one batched matmul, the map of
@@ -128,6 +140,8 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
     Args:
         problem: ``B`` problems.
         pose: ``[R | t]`` ``(B, 3, 4)``, or ``(B, C, 3, 4)`` for ``C`` candidate poses per problem.
+        kernel: a name in :data:`.robust.KERNELS`; a robust kernel sums ``rho_1`` of each point's
+            squared weighted residual (see the module docstring).
 
     Returns:
         Costs ``(B,)`` or ``(B, C)``.
@@ -144,14 +158,17 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor) -> torch.Tensor:
     behind = ~(depth > 0)  # NaN depths count as behind
     if q.requires_grad:
         u = q[..., :2, :] / torch.where(behind, 1.0, depth)
-        cost = (weight * (u - pixels)).square().sum((-1, -2))
+        squared = (weight * (u - pixels)).square()
     else:  # the same arithmetic in place: no temporaries of the size of q
-        residual = q[..., :2, :].div_(depth.masked_fill_(behind, 1.0)).sub_(pixels).mul_(weight)
-        cost = residual.square_().sum((-1, -2))
+        squared = q[..., :2, :].div_(depth.masked_fill_(behind, 1.0)).sub_(pixels).mul_(weight).square_()
+    if kernel == "l2":
+        cost = squared.sum((-1, -2))
+    else:
+        cost = unit_kernel(kernel, squared.sum(-2)).value.sum(-1)
     return torch.where((weighted & behind[..., 0, :]).any(-1), float("inf"), cost)
 
 
-def quadratic_model(problem: PlanarProblem, pose: torch.Tensor) -> QuadraticModel:
+def quadratic_model(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l2") -> QuadraticModel:
     """Cost, gradient, Gauss-Newton matrix and exact Hessian of every problem at ``pose`` ``[R | t]`` ``(B, 3, 4)``.
 
     One matmul lifts the homogeneous points to ``[p; q]`` (``p = R X + t``, ``q = K p``); the
@@ -162,7 +179,9 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor) -> QuadraticMode
     ``Y = sum F db^T = [(sum F p^T) [k_z]_x, (sum F) k_z^T]``, the sums over the points read from
     one ``(B, 9, M) @ (B, M, 3)`` product. Points not in front of the camera (``b <= 0``) are
     evaluated at ``b = 1`` (finite values, so no NaN reaches a gradient) and make the cost
-    ``+inf`` when they are weighted.
+    ``+inf`` when they are weighted. A robust ``kernel`` (a name in :data:`.robust.KERNELS`)
+    scales each point's ``e`` and ``w J`` by ``rho'`` and ``sqrt(rho')`` and adds
+    ``2 sum rho'' g_m g_m^T`` to ``H`` (the module docstring).
     """
     B, M = pose.shape[0], problem.points.shape[-1]
     K = problem.K
@@ -180,10 +199,19 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor) -> QuadraticMode
     p0, p1, p2 = lifted[:, :3, None].unbind(1)
     jacobian = torch.stack([*_cross(p0, p1, p2, a0, a1, a2), a0, a1, a2], 1)  # (B, 6, 2, M): w J
     flat = jacobian.view(B, 6, 2 * M)
-    A = torch.bmm(flat, flat.transpose(1, 2))
     (a_x, a_y), (r_x, r_y) = a.unbind(2), residual[:, None].unbind(2)
     e = torch.addcmul(a_x * r_x, a_y, r_y)  # (B, 3, M)
     rj = torch.cat([*_cross(p0, p1, p2, *e[:, :, None].unbind(1)), e], 1)  # (B, 6, M): sum_c w^2 r_c J_c
+    if kernel == "l2":
+        A = torch.bmm(flat, flat.transpose(1, 2))
+        cost = residual.square().sum((1, 2))
+        robust_term = None
+    else:
+        terms = unit_kernel(kernel, residual.square().sum(1))  # (B, M)
+        A = torch.bmm(flat * terms.first.repeat(1, 2)[:, None], flat.transpose(1, 2))
+        cost = terms.value.sum(-1)
+        robust_term = torch.bmm(rj * (2 * terms.second[:, None]), rj.transpose(1, 2))
+        e, rj = e * terms.first[:, None], rj * terms.first[:, None]
     g = rj.sum(-1)
     F = rj * inv_depth
     moments = torch.bmm(torch.cat([e, F], 1), lifted[:, :3].transpose(1, 2))  # (B, 9, 3): sum e p^T, sum F p^T
@@ -191,7 +219,8 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor) -> QuadraticMode
     Y = torch.cat([torch.bmm(moments[:, 3:], _skew(kz)), F.sum(-1)[..., None] * kz[:, None]], -1)
     rotation = (moments[:, :3].reshape(B, 9) @ _constants(K.dtype, K.device)[1]).view(B, 6, 6)
     H = A - Y - Y.transpose(1, 2) + rotation
-    cost = residual.square().sum((1, 2))
+    if robust_term is not None:
+        H = H + robust_term
     return QuadraticModel(torch.where((problem.weighted > front[:, 0]).any(-1), float("inf"), cost), g, A, H)
 
 

@@ -43,8 +43,9 @@ class QuadraticModel(NamedTuple):
     """The objective and its derivatives at a pose, in the tangent ``[omega, v]`` (see :mod:`.reprojection`).
 
     Attributes:
-        cost: ``sum w^2 ||proj(K, R X + t) - x2d||^2`` ``(B,)``; ``+inf`` where a weighted point
-            is not in front of the camera.
+        cost: ``sum w^2 ||proj(K, R X + t) - x2d||^2`` ``(B,)`` (with a robust kernel, the sum of
+            its values, :mod:`.reprojection`); ``+inf`` where a weighted point is not in front of
+            the camera.
         gradient: half the objective's gradient ``g`` ``(B, 6)``.
         gauss_newton: the Gauss-Newton matrix ``A = sum w^2 J^T J`` ``(B, 6, 6)``.
         hessian: half the objective's exact Hessian ``H`` ``(B, 6, 6)``.
@@ -63,11 +64,15 @@ class SolverOptions(NamedTuple):
         backward: ``"implicit"`` or ``"unroll"`` (see :class:`Solution`).
         max_iters: iteration cap.
         tol: the backend's stopping tolerance.
+        kernel: the cost of each point's squared weighted residual, a name in
+            :data:`.robust.KERNELS` (robust kernels at unit threshold: the layer folds the
+            threshold into the weights).
     """
 
     backward: str
     max_iters: int
     tol: float
+    kernel: str = "l2"
 
 
 class Solution(NamedTuple):
@@ -102,13 +107,14 @@ class PnPResult(NamedTuple):
     Attributes:
         R: rotations ``(B, 3, 3)``, object to camera (``x_cam = R @ X + t``).
         t: translations ``(B, 3)``.
-        cost: ``sum w^2 ||proj(K, R x3d + t) - x2d||^2`` at the returned pose ``(B,)``; 0 for
-            degenerate problems.
+        cost: the objective at the returned pose ``(B,)``: ``sum w^2 ||proj(K, R x3d + t) - x2d||^2``,
+            or with a robust kernel ``sum rho_delta(w^2 ||...||^2)``; 0 for degenerate problems.
         converged: ``(B,)`` bool. Gradients flow only through converged problems.
         covariance: ``(B, 6, 6)`` pose covariance in the tangent ``[omega, v]`` (left update of
             the camera-frame points ``p -> Exp(omega) p + v``): ``cost / (n - 6) * A^-1`` with
-            ``A`` the Gauss-Newton matrix and ``n`` the number of weighted residuals; zeros where
-            not converged. Returned without gradient.
+            ``A`` the Gauss-Newton matrix (with a robust kernel, its reweighted form and ``cost``
+            the robust one) and ``n`` the number of weighted residuals; zeros where not
+            converged. Returned without gradient.
     """
 
     R: torch.Tensor

@@ -191,7 +191,7 @@ def test_the_backend_is_looked_up_in_the_table(monkeypatch):
 
     monkeypatch.setitem(BACKENDS, "native", recording)
     assert weighted_pnp(P.x3d, P.x2d, P.weight, P.K, max_iters=20).converged.all()
-    assert calls == [((4, 8, 2), ("implicit", 20, 1e-10))]
+    assert calls == [((4, 8, 2), ("implicit", 20, 1e-10, "l2"))]
 
 
 def test_a_backend_without_the_final_model_gets_the_same_checks_and_gradients(monkeypatch):
