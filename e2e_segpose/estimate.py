@@ -196,7 +196,7 @@ def score(
                     ransac_poses(corrs, cameras[b], seed=seed, config=config) for b, corrs in enumerate(selections)
                 ]
                 if strategy.kind == "wpnp":
-                    estimates.poses[name] = _refined(posed, kp3d, cameras)
+                    estimates.poses[name] = _refined(posed, kp3d, cameras, config)
                 else:
                     estimates.poses[name] = [[estimate for estimate, _ in image] for image in posed]
                 estimates.seconds[name] = time.perf_counter() - tic
@@ -206,7 +206,10 @@ def score(
 
 
 def _refined(
-    posed: Sequence[Sequence[tuple[PoseEstimate, Correspondences]]], keypoints_3d: torch.Tensor, cameras: torch.Tensor
+    posed: Sequence[Sequence[tuple[PoseEstimate, Correspondences]]],
+    keypoints_3d: torch.Tensor,
+    cameras: torch.Tensor,
+    config: FusionConfig,
 ) -> list[list[PoseEstimate]]:
     """The ``wpnp`` refinement of every image's RANSAC poses, all images in one batched call.
 
@@ -214,6 +217,7 @@ def _refined(
         posed: per image, its RANSAC-EPnP estimates with the correspondences they came from.
         keypoints_3d: ``(K, N, 3)`` float64 class keypoints, metres.
         cameras: ``(B, 3, 3)`` float64 intrinsics, one per image.
+        config: the fusion settings (its ``wpnp_*`` fields set the refinement).
 
     Returns:
         Per image, its estimates refined (:func:`e2e_segpose.wpnp.refine_estimates`).
@@ -221,7 +225,7 @@ def _refined(
     flat = [(estimate, corr.instance) for image in posed for estimate, corr in image]
     counts = [len(image) for image in posed]
     image_of = torch.repeat_interleave(torch.arange(len(posed)), torch.tensor(counts, dtype=torch.long))
-    refined = iter(refine_estimates(flat, keypoints_3d, cameras[image_of]))
+    refined = iter(refine_estimates(flat, keypoints_3d, cameras[image_of], config))
     return [[next(refined) for _ in range(count)] for count in counts]
 
 

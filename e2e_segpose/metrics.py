@@ -52,6 +52,8 @@ __all__ = [
     "results_table",
     "table_number",
     "median_depth_ratio",
+    "PairedComparison",
+    "paired_comparison",
     "write_table_csv",
     "write_table_markdown",
     "markdown_table",
@@ -240,6 +242,63 @@ def median_depth_ratio(results: Sequence[InstanceResult]) -> float | None:
     """
     ratios = [r.depth_ratio for r in results if r.depth_ratio is not None]
     return float(np.median(ratios)) if ratios else None
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Two methods on the same ground-truth instances, by one criterion (e.g. ADD-0.1d).
+
+    Attributes:
+        gained: instances the second method gets right and the first wrong.
+        lost: instances the first gets right and the second wrong.
+        p_value: exact two-sided McNemar test of ``gained`` against ``lost`` (the binomial test
+            of the discordant pairs at 1/2; 1 when there are none).
+    """
+
+    gained: int
+    lost: int
+    p_value: float
+
+
+def paired_comparison(
+    first: Sequence[InstanceResult], second: Sequence[InstanceResult], criterion: str = "ADD-0.1d"
+) -> PairedComparison:
+    """Instances gained and lost from ``first`` to ``second`` and McNemar's exact p-value.
+
+    McNemar (1947): under the null hypothesis that both methods are equally accurate, each
+    discordant instance (right by one method only) is gained or lost with probability 1/2, so
+    ``p = min(1, 2 P[Binomial(gained + lost, 1/2) <= min(gained, lost)])``.
+
+    Args:
+        first, second: the errors of the same ground-truth instances in the same order (the
+            same evaluation split), e.g. :attr:`e2e_segpose.evaluate.StrategyResults.results`.
+        criterion: ``"ADD-0.1d"`` (ADD or ADD-S below 10 % of the diameter) or ``"REP-5px"``.
+
+    Raises:
+        ValueError: the lists differ in length or in their objects, or an unknown criterion.
+    """
+    if len(first) != len(second) or any(a.obj_id != b.obj_id for a, b in zip(first, second)):
+        raise ValueError("paired_comparison needs the results of the same instances, in the same order")
+    if criterion == "ADD-0.1d":
+        right = [
+            (
+                is_correct(a.add_m, ADD_THRESHOLD_FRACTION * a.diameter),
+                is_correct(b.add_m, ADD_THRESHOLD_FRACTION * b.diameter),
+            )
+            for a, b in zip(first, second)
+        ]
+    elif criterion == "REP-5px":
+        right = [
+            (is_correct(a.rep_px, REP_THRESHOLD_PX), is_correct(b.rep_px, REP_THRESHOLD_PX))
+            for a, b in zip(first, second)
+        ]
+    else:
+        raise ValueError(f"criterion must be 'ADD-0.1d' or 'REP-5px', got {criterion!r}")
+    gained = sum(1 for a, b in right if b and not a)
+    lost = sum(1 for a, b in right if a and not b)
+    n = gained + lost
+    tail = sum(math.comb(n, k) for k in range(min(gained, lost) + 1)) / 2.0**n
+    return PairedComparison(gained, lost, min(1.0, 2.0 * tail))
 
 
 # --------------------------------------------------------------------------- tables

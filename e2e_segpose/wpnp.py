@@ -2,22 +2,30 @@
 
 ``wpnp`` = ``B-n`` selection and seeded RANSAC-EPnP (the baseline) for a starting pose, then
 :func:`e2e_segpose.layers.weighted_pnp` over *all* the instance's candidates (every cell x
-keypoint), each weighted by its predicted confidence. The weighted PnP minimises
-``sum_m w_m^2 ||proj(K, R X_m + t) - x_m||^2`` from the RANSAC pose; where it does not converge
-the RANSAC pose is kept.
+keypoint), each weighted by its predicted confidence, from the RANSAC pose; where it does not
+converge the RANSAC pose is kept. The refinement's cost is a robust kernel of each candidate's
+weighted reprojection error (:class:`e2e_segpose.layers.RobustKernel`; the kernel, its
+threshold and a confidence floor are :class:`~e2e_segpose.fusion.types.FusionConfig`'s
+``wpnp_*`` settings), or least squares, ``sum_m w_m^2 ||proj(K, R X_m + t) - x_m||^2``. A robust
+kernel is needed because the candidates of low confidence are not only noisy but biased
+towards the object's centre: under least squares they shrink the projected box and move the
+object away from the camera. ``tools/wpnp_choice.py`` measures the settings on a choice split
+(``docs/pnp.md``, "The wpnp strategy").
 
 Weights are normalised per instance to mean 1 over its candidates (:func:`normalise_weights`):
 the optimum does not depend on a common scale of the weights, and the normalisation keeps the
 problem's conditioning (and the end-to-end gradients) independent of how confident the network
 is overall, so confidences can neither collapse nor explode through the pose loss.
 
-All candidates of one keypoint share its 3D point, so they are merged before the solve
-(:func:`merged_candidates`): for candidates ``x_c`` with weights ``w_c``,
+Under least squares, all candidates of one keypoint share its 3D point, so they are merged
+before the solve (:func:`merged_candidates`): for candidates ``x_c`` with weights ``w_c``,
 ``sum_c w_c^2 ||u - x_c||^2 = W ||u - xbar||^2 + sum_c w_c^2 ||x_c - xbar||^2`` with
 ``W = sum_c w_c^2`` and ``xbar = sum_c w_c^2 x_c / W``. The second term does not depend on the
 pose, so the weighted PnP over the ``N`` merged points (weights ``sqrt(W)``) has the same optimum
 and the same pose derivatives as the one over all ``C N`` candidates, and autograd carries the
-gradients back through the merge to every candidate; it is ``C`` times smaller.
+gradients back through the merge to every candidate; it is ``C`` times smaller. A robust
+kernel weighs each candidate by its own residual, so there the candidates are solved unmerged
+(:func:`padded_candidates`).
 
 This module sits above :mod:`e2e_segpose.fusion` (whose instances and RANSAC poses it takes)
 and below the strategy dispatch, :mod:`e2e_segpose.estimate`.
@@ -32,35 +40,50 @@ import numpy as np
 import torch
 from torch.nn.utils.rnn import pad_sequence
 
-from e2e_segpose.fusion.types import InstanceCells, PoseEstimate
-from e2e_segpose.layers import PnPResult, weighted_pnp
+from e2e_segpose.fusion.types import FusionConfig, InstanceCells, PoseEstimate
+from e2e_segpose.layers import PnPResult, RobustKernel, weighted_pnp
 
 __all__ = ["padded_candidates", "normalise_weights", "merged_candidates", "refine_poses", "refine_estimates"]
 
 
+def _most_confident(instance: InstanceCells, top: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per keypoint, the ``top`` most confident of the instance's candidates (all when it has fewer cells).
+
+    Returns ``keypoints (k, N, 2)`` and ``confidences (k, N)``, ``k = min(top, C)``, rank-major
+    (differentiable: a gather of the instance's tensors).
+    """
+    if top <= 0 or instance.num_cells <= top:
+        return instance.keypoints, instance.confidences
+    order = instance.confidences.detach().topk(top, dim=0).indices  # (k, N)
+    keypoints = instance.keypoints.gather(0, order[..., None].expand(-1, -1, 2))
+    return keypoints, instance.confidences.gather(0, order)
+
+
 def padded_candidates(
-    instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor]
+    instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor], top: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every cell x keypoint candidate of each instance, zero-padded into one batch.
+    """The cell x keypoint candidates of each instance, zero-padded into one batch.
 
     Args:
         instances: ``I`` instances with ``C_i`` cells and N keypoints each.
         keypoints_3d: per instance, ``(N, 3)`` object keypoints (metres).
+        top: per keypoint, only the ``top`` most confident candidates (0: every cell's).
 
     Returns:
         ``x3d (I, M, 3)``, ``x2d (I, M, 2)`` pixels and ``weight (I, M)`` confidences, with
-        ``M = max C_i N``, on the instances' device and in their dtype; padding has weight 0
-        (ignored by the weighted PnP).
+        ``M = max k_i N`` (``k_i`` = ``C_i``, or at most ``top``), on the instances' device and
+        in their dtype; padding has weight 0 (ignored by the weighted PnP).
     """
     if not instances:
         raise ValueError("instances must not be empty")
     like = instances[0].keypoints
-    cells = torch.tensor([inst.num_cells for inst in instances])
+    chosen = [_most_confident(inst, top) for inst in instances]
+    cells = torch.tensor([keypoints.shape[0] for keypoints, _ in chosen])
     kp3d = torch.stack([kp.to("cpu", like.dtype) for kp in keypoints_3d])  # on the host: one copy to the device
     real = torch.arange(int(cells.max()))[None] < cells[:, None]  # (I, max C_i): a cell, not padding
     x3d = torch.where(real[..., None, None], kp3d[:, None], 0.0).view(len(instances), -1, 3)
-    x2d = pad_sequence([inst.keypoints.reshape(-1, 2) for inst in instances], batch_first=True)
-    weight = pad_sequence([inst.confidences.reshape(-1) for inst in instances], batch_first=True)
+    x2d = pad_sequence([keypoints.reshape(-1, 2) for keypoints, _ in chosen], batch_first=True)
+    weight = pad_sequence([confidences.reshape(-1) for _, confidences in chosen], batch_first=True)
     return x3d.to(like.device), x2d, weight
 
 
@@ -72,7 +95,10 @@ def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
 
 
 def merged_candidates(
-    instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor], dtype: torch.dtype = torch.float64
+    instances: Sequence[InstanceCells],
+    keypoints_3d: Sequence[torch.Tensor],
+    dtype: torch.dtype = torch.float64,
+    min_confidence: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per instance and keypoint, the weighted mean of its candidates and their merged weight.
 
@@ -83,6 +109,7 @@ def merged_candidates(
         instances: ``I`` instances with ``C_i`` cells and the same ``N`` keypoints each.
         keypoints_3d: per instance, ``(N, 3)`` object keypoints (metres).
         dtype: dtype of the returned tensors.
+        min_confidence: candidates below this confidence are left out (weight 0).
 
     Returns:
         ``x3d (I, N, 3)``, ``x2d (I, N, 2)`` (the means ``xbar``, pixels) and ``weight (I, N)``
@@ -91,7 +118,7 @@ def merged_candidates(
     """
     x3d, x2d, weight = (v.to(dtype) for v in padded_candidates(instances, keypoints_3d))
     count, N = len(instances), keypoints_3d[0].shape[0]
-    w2 = normalise_weights(weight).square().view(count, -1, N)  # (I, C, N)
+    w2 = normalise_weights(_floored(weight, min_confidence)).square().view(count, -1, N)  # (I, C, N)
     total = w2.sum(1)
     seen = total > 0
     safe = torch.where(seen, total, torch.ones_like(total))
@@ -108,26 +135,45 @@ def refine_poses(
     *,
     max_iters: int = 50,
     dtype: torch.dtype = torch.float64,
+    robust: RobustKernel | None = None,
+    min_confidence: float = 0.0,
+    top: int = 0,
+    weight_power: float = 1.0,
 ) -> PnPResult:
     """Weighted PnP over all candidates of each instance, from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
 
     ``K`` is ``(3, 3)`` or ``(I, 3, 3)`` (instances of several images may be refined together).
-    The candidates are merged per keypoint (:func:`merged_candidates`), so the result's pose,
-    ``converged`` flag and gradients are those of the problem over all candidates, while its
-    ``cost`` and ``covariance`` are those of the ``N``-point merged problem. Runs in ``dtype``
-    (float64 for training, where the implicit gradients need the exact optimum; float32 is
-    enough for inference, see :func:`refine_estimates`); differentiable w.r.t. the instances'
-    keypoints and confidences (implicit gradients).
+    The weights are the confidences normalised per instance (:func:`normalise_weights`), 0 below
+    ``min_confidence``. Under least squares (``robust=None``) the candidates are merged per
+    keypoint (:func:`merged_candidates`), so the result's pose, ``converged`` flag and gradients
+    are those of the problem over all candidates, while its ``cost`` and ``covariance`` are those
+    of the ``N``-point merged problem; with a ``robust`` kernel every candidate is a point of
+    its own. Runs in ``dtype`` (float64 for training, where the implicit gradients need the exact
+    optimum; float32 is enough for inference, see :func:`refine_estimates`); differentiable
+    w.r.t. the instances' keypoints and confidences (implicit gradients).
     """
-    x3d, x2d, weight = merged_candidates(instances, keypoints_3d, dtype)
+    if robust is None:
+        x3d, x2d, weight = merged_candidates(instances, keypoints_3d, dtype, min_confidence)
+    else:
+        x3d, x2d, confidence = (v.to(dtype) for v in padded_candidates(instances, keypoints_3d, top))
+        weight = normalise_weights(_floored(confidence, min_confidence) ** weight_power)
     device = x3d.device
-    return weighted_pnp(
-        x3d, x2d, weight, K.to(device, dtype), R0.to(device, dtype), t0.to(device, dtype), max_iters=max_iters
-    )
+    K, R0, t0 = (v.to(device, dtype) for v in (K, R0, t0))
+    return weighted_pnp(x3d, x2d, weight, K, R0, t0, max_iters=max_iters, robust=robust)
+
+
+def _floored(confidence: torch.Tensor, min_confidence: float) -> torch.Tensor:
+    """``confidence`` with the entries below ``min_confidence`` set to 0 (none when it is 0)."""
+    if min_confidence <= 0:
+        return confidence
+    return torch.where(confidence >= min_confidence, confidence, torch.zeros_like(confidence))
 
 
 def refine_estimates(
-    estimates: Sequence[tuple[PoseEstimate, InstanceCells]], keypoints_3d: torch.Tensor, K: torch.Tensor
+    estimates: Sequence[tuple[PoseEstimate, InstanceCells]],
+    keypoints_3d: torch.Tensor,
+    K: torch.Tensor,
+    config: FusionConfig | None = None,
 ) -> list[PoseEstimate]:
     """The ``wpnp`` refinement of RANSAC-EPnP estimates (:func:`e2e_segpose.estimate.estimate_poses`).
 
@@ -137,14 +183,14 @@ def refine_estimates(
         keypoints_3d: ``(K, N, 3)`` float64 class keypoints, metres.
         K: ``(3, 3)`` float64 camera of the image the keypoints are expressed in, or
             ``(len(estimates), 3, 3)``, one per estimate.
+        config: the fusion settings whose ``wpnp_*`` fields set the refinement (None: the defaults).
 
     Returns:
         The estimates with refined poses where the weighted PnP converged.
 
     The solve runs in float32 (step tolerance ``1e-5`` of the pose's scale,
-    :func:`e2e_segpose.layers.default_tol`): about half the time of float64, with
-    translations 0.2 micrometres from the float64 optimum on the fusion benchmark's scene (one
-    measurement; ``tests/test_wpnp.py`` checks 10 micrometres on a noisy scene).
+    :func:`e2e_segpose.layers.default_tol`); ``tests/test_wpnp.py`` checks its translations
+    against the float64 optimum on a noisy scene.
     """
     if not estimates:
         return []
@@ -152,8 +198,15 @@ def refine_estimates(
     kp3d = [keypoints_3d[inst.class_index - 1] for inst in instances]
     R0 = torch.from_numpy(np.stack([e.R for e, _ in estimates]))
     t0 = torch.from_numpy(np.stack([e.t for e, _ in estimates]))
+    config = config or FusionConfig()
+    settings = {
+        "robust": config.wpnp_robust,
+        "min_confidence": config.wpnp_min_confidence,
+        "top": config.wpnp_top,
+        "weight_power": config.wpnp_weight_power,
+    }
     with torch.inference_mode():  # only numpy leaves: no autograd bookkeeping (version counters, views)
-        result = refine_poses(instances, kp3d, R0, t0, K, dtype=torch.float32)
+        result = refine_poses(instances, kp3d, R0, t0, K, dtype=torch.float32, **settings)
     R, t = result.R.cpu().double().numpy(), result.t.cpu().double().numpy()
     refined = []
     for i, ((estimate, inst), converged) in enumerate(zip(estimates, result.converged.tolist())):

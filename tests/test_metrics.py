@@ -231,3 +231,25 @@ def test_table_validation():
         InstanceResult(1, 1.0, 0.1, 0.0)
     with pytest.raises(ValueError, match="rep_px"):
         InstanceResult(1, float("nan"), 0.1, 1.0)
+
+
+def test_paired_comparison_counts_discordant_instances_and_mcnemar_p():
+    from e2e_segpose.metrics import paired_comparison
+
+    def results(add_m: list[float | None]) -> list[InstanceResult]:
+        return [InstanceResult(1, 1.0, a, 1.0) for a in add_m]  # ADD-0.1d threshold 0.1 m
+
+    first = results([0.05, 0.05, 0.2, 0.2, 0.2, None, 0.05])
+    second = results([0.05, 0.2, 0.05, 0.05, 0.05, 0.05, 0.05])
+    paired = paired_comparison(first, second)
+    assert (paired.gained, paired.lost) == (4, 1)
+    assert paired.p_value == pytest.approx(2 * (1 + 5) / 32)  # 2 P[Bin(5, 1/2) <= 1] = 0.375
+    assert paired_comparison(first, first).p_value == 1.0
+    many = paired_comparison(results([0.2] * 20), results([0.05] * 20))
+    assert (many.gained, many.lost) == (20, 0) and many.p_value == pytest.approx(2 / 2**20)
+    rep = paired_comparison([InstanceResult(1, 6.0, 0.0, 1.0)], [InstanceResult(1, 4.0, 0.0, 1.0)], "REP-5px")
+    assert (rep.gained, rep.lost) == (1, 0)
+    with pytest.raises(ValueError, match="same instances"):
+        paired_comparison(first, second[:-1])
+    with pytest.raises(ValueError, match="criterion"):
+        paired_comparison(first, second, "ADD")

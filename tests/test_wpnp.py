@@ -7,6 +7,7 @@ import torch
 
 from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances, instance_from_cells
+from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import project_points
 from e2e_segpose.layers import weighted_pnp
 from e2e_segpose.wpnp import merged_candidates, normalise_weights, padded_candidates, refine_estimates, refine_poses
@@ -123,7 +124,10 @@ def test_inference_refinement_in_float32_agrees_with_the_float64_optimum():
     [[start]] = estimate_poses(scene.output(), BOX[None], CAMERA, IMAGE_SIZE, "B-10")
     kp3d, K = torch.from_numpy(BOX[None]), torch.from_numpy(CAMERA)
     [refined] = refine_estimates([(start, inst)], kp3d, K)
-    exact = refine_poses([inst], [kp3d[0]], torch.from_numpy(start.R)[None], torch.from_numpy(start.t)[None], K)
+    config = FusionConfig()  # the default refinement: a robust kernel over every candidate
+    assert config.wpnp_robust is not None
+    R0, t0 = torch.from_numpy(start.R)[None], torch.from_numpy(start.t)[None]
+    exact = refine_poses([inst], [kp3d[0]], R0, t0, K, robust=config.wpnp_robust, top=config.wpnp_top)
     assert exact.converged.all() and refined.R.dtype == np.float64
     assert np.abs(refined.t - exact.t[0].numpy()).max() < 1e-5  # metres, at about 1 m
     assert np.abs(refined.R - exact.R[0].numpy()).max() < 1e-5

@@ -9,6 +9,11 @@ paper's losses, which stay as regularisers:
 
     L = seg_weight L_seg + beta L_pos + gamma L_conf + pose_weight L_pose
 
+The network runs as baseline training runs it (:func:`~e2e_segpose.train.baseline.training_forward`:
+the recipe's ``precision`` and ``channels_last``). The weighted PnP minimises least squares or,
+with ``robust_kernel``, a robust cost of each candidate's reprojection error (the kernel the
+``wpnp`` strategy refines with, :class:`e2e_segpose.layers.RobustKernel`).
+
 Guards: instances with fewer than ``min_cells`` cells, no RANSAC pose, or a weighted PnP that
 did not converge are skipped (``L_pose`` is the mean over the rest, 0 if none); weights are
 normalised per instance (mean 1) so the confidences can neither collapse nor explode through
@@ -20,6 +25,7 @@ The recipe is a baseline recipe plus an ``[e2e]`` table (keys of :class:`E2EConf
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -31,13 +37,22 @@ from e2e_segpose.device import select_device
 from e2e_segpose.fusion.instances import detach_to_cpu, group_cells, instance_from_cells
 from e2e_segpose.fusion.ransac import ransac_epnp
 from e2e_segpose.fusion.selection import select_correspondences
-from e2e_segpose.fusion.types import FusionConfig
+from e2e_segpose.fusion.types import FusionConfig, parse_strategy
+from e2e_segpose.layers import RobustKernel
+from e2e_segpose.layers.robust import KERNELS
 from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.model.checkpoint import Checkpoint, ObjectRecord
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.recipe import Recipe
-from e2e_segpose.train.baseline import epoch_loader, first_camera, paper_loss, training_run
+from e2e_segpose.train.baseline import (
+    epoch_loader,
+    first_camera,
+    paper_loss,
+    prepare_model,
+    training_forward,
+    training_run,
+)
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
 from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import load_recipe, recipe_path
@@ -65,6 +80,12 @@ class E2EConfig:
             REP in units of 10 px, which still gives gradient when poses are far off in depth).
         loss_cap: per-instance pose loss cap (diameters for ``add``, 10 px for ``reprojection``).
         max_iters: Levenberg-Marquardt iterations of the weighted PnP.
+        robust_kernel: the weighted PnP's cost: ``"l2"`` (least squares), ``"huber"`` or ``"cauchy"``.
+        robust_threshold: its threshold, pixels at the mean weight (weights normalised to mean 1
+            per instance).
+
+    Raises:
+        ValueError: a setting out of its range, named.
     """
 
     pose_weight: float = 1.0
@@ -76,6 +97,42 @@ class E2EConfig:
     pose_loss: str = "add"
     loss_cap: float = 1.0
     max_iters: int = 30
+    robust_kernel: str = "l2"
+    robust_threshold: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("pose_weight", "seg_weight"):
+            if not (_number(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"[e2e] {name} must be a number >= 0, got {getattr(self, name)!r}")
+        for name in ("loss_cap", "robust_threshold"):
+            if not (_number(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"[e2e] {name} must be a positive number, got {getattr(self, name)!r}")
+        if not (_number(self.init_conf_threshold) and 0 <= self.init_conf_threshold <= 1):
+            raise ValueError(f"[e2e] init_conf_threshold is a probability in [0, 1], got {self.init_conf_threshold!r}")
+        for name, least in (("min_cells", 1), ("num_points", 1), ("max_iters", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"[e2e] {name} must be an int >= {least}, got {value!r}")
+        try:
+            strategy = parse_strategy(self.init_strategy)
+        except (ValueError, TypeError):
+            strategy = None
+        if strategy is None or strategy.kind != "B":
+            raise ValueError(f"[e2e] init_strategy must be 'B-<n>' (e.g. 'B-10'), got {self.init_strategy!r}")
+        if self.pose_loss not in ("add", "reprojection"):
+            raise ValueError(f"[e2e] pose_loss must be 'add' or 'reprojection', got {self.pose_loss!r}")
+        if self.robust_kernel not in KERNELS:
+            raise ValueError(f"[e2e] robust_kernel must be one of {KERNELS}, got {self.robust_kernel!r}")
+
+    @property
+    def robust(self) -> RobustKernel | None:
+        """The weighted PnP's kernel, ``None`` for least squares."""
+        return None if self.robust_kernel == "l2" else RobustKernel(self.robust_kernel, float(self.robust_threshold))
+
+
+def _number(value: object) -> bool:
+    """A finite int or float, not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def load_e2e_recipe(name_or_path: str | Path) -> tuple[Recipe, E2EConfig]:
@@ -99,11 +156,10 @@ def load_e2e_recipe(name_or_path: str | Path) -> tuple[Recipe, E2EConfig]:
     bad = set(table) - allowed
     if bad:
         raise ValueError(f"recipe {recipe.name!r}: unknown key(s) {sorted(bad)} in [e2e]; allowed {sorted(allowed)}")
-    config = E2EConfig(**table)
-    if config.pose_loss not in ("add", "reprojection"):
-        raise ValueError(
-            f"recipe {recipe.name!r}: [e2e] pose_loss must be 'add' or 'reprojection', got {config.pose_loss!r}"
-        )
+    try:
+        config = E2EConfig(**table)
+    except ValueError as error:
+        raise ValueError(f"recipe {recipe.name!r} ({path}): {error}") from None
     return recipe, config
 
 
@@ -173,6 +229,7 @@ class PoseTerm:
             torch.from_numpy(np.stack([s.t for s in starts])),
             K,
             max_iters=self.config.max_iters,
+            robust=self.config.robust,
         )
         classes = torch.tensor([k - 1 for _, _, k in truths])
         truth = (batch.inst_R[b_idx, j_idx].to(result.R), batch.inst_t[b_idx, j_idx].to(result.R))
@@ -226,14 +283,14 @@ def finetune(
     dataset = TrainingSet(samples, objects, recipe)
 
     dev = select_device(device)
-    model: SegPoseNet = network.to(dev)
+    model: SegPoseNet = prepare_model(network.to(dev), recipe.optim)
     weights = torch.tensor(class_weights, dtype=torch.float32, device=dev)
     criterion = paper_loss(recipe, weights)
     pose_term = PoseTerm(objects, recipe.data.input_size, config)
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
-        output = model(batch.images)
+        output = training_forward(model, batch.images, recipe.optim)
         terms = criterion(output, batch.cls, batch.kp2d)
         pose = pose_term(output, batch)
         total = (

@@ -15,6 +15,9 @@ from typing import Literal
 import numpy as np
 import torch
 
+from e2e_segpose.layers import RobustKernel
+from e2e_segpose.layers.robust import KERNELS
+
 __all__ = [
     "STRATEGY_FORMS",
     "Strategy",
@@ -102,6 +105,14 @@ class FusionConfig:
         reprojection_error: RANSAC inlier threshold in pixels (OpenCV default 8).
         ransac_iterations: RANSAC iterations (OpenCV default 100).
         ransac_confidence: RANSAC confidence (OpenCV default 0.99).
+        wpnp_kernel: the cost of the ``wpnp`` refinement (:mod:`e2e_segpose.wpnp`): ``"l2"``
+            (least squares), ``"huber"`` or ``"cauchy"`` (:class:`e2e_segpose.layers.RobustKernel`).
+        wpnp_threshold: its robust threshold, pixels at the mean weight (the weights are the
+            confidences normalised to mean 1 per instance); a fraction of the instance's
+            spread with ``wpnp_adaptive``.
+        wpnp_adaptive: the threshold relative to each instance's scale
+            (:func:`e2e_segpose.layers.robust.adaptive_threshold`).
+        wpnp_min_confidence: ``wpnp`` candidates with a lower confidence get weight 0.
     """
 
     class_threshold: float = 0.3
@@ -113,9 +124,15 @@ class FusionConfig:
     reprojection_error: float = 8.0
     ransac_iterations: int = 100
     ransac_confidence: float = 0.99
+    wpnp_kernel: str = "cauchy"
+    wpnp_threshold: float = 3.0
+    wpnp_adaptive: bool = False
+    wpnp_min_confidence: float = 0.0
+    wpnp_top: int = 0
+    wpnp_weight_power: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("class_threshold", "conf_threshold", "min_cell_prob"):
+        for name in ("class_threshold", "conf_threshold", "min_cell_prob", "wpnp_min_confidence"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:  # also refuses NaN
                 raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value}")
@@ -131,6 +148,19 @@ class FusionConfig:
             raise ValueError(f"ransac_iterations must be >= 1, got {self.ransac_iterations}")
         if not 0 < self.ransac_confidence < 1:
             raise ValueError(f"ransac_confidence must lie in (0, 1), got {self.ransac_confidence}")
+        if self.wpnp_kernel not in KERNELS:
+            raise ValueError(f"wpnp_kernel must be one of {KERNELS}, got {self.wpnp_kernel!r}")
+        try:
+            self.wpnp_robust
+        except ValueError as error:
+            raise ValueError(f"wpnp_threshold / wpnp_adaptive: {error}") from None
+
+    @property
+    def wpnp_robust(self) -> RobustKernel | None:
+        """The ``wpnp`` refinement's kernel, ``None`` for least squares."""
+        if self.wpnp_kernel == "l2":
+            return None
+        return RobustKernel(self.wpnp_kernel, self.wpnp_threshold, self.wpnp_adaptive)
 
     @property
     def detection(self) -> tuple[float, float, float, int]:

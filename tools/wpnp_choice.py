@@ -1,0 +1,123 @@
+"""Choose the ``wpnp`` refinement's settings on a choice split (docs/pnp.md, "The wpnp strategy").
+
+Runs a checkpoint once over a held-out split and scores ``B-10`` and ``wpnp`` under every
+setting of a grid of the refinement's ``FusionConfig`` fields (kernel, threshold, adaptive
+threshold, confidence floor), all at the authors' detection thresholds, and writes one row per
+setting to ``OUT/wpnp_choice.csv`` and ``OUT/wpnp_choice.md``: REP-5px, ADD-0.1d, posed instances,
+the median estimated-over-true depth, fusion ms per object (``wpnp``'s includes its ``B-10``
+start), and the paired comparison with ``B-10`` (instances gained and lost by ADD-0.1d, McNemar
+p). Use a split of its own, not the one the result is reported on::
+
+    segpose synth --out runs/choice --n 100 --heldout --rotations upright --width 320 --height 240 --seed 2718
+    OMP_NUM_THREADS=1 python tools/wpnp_choice.py train/pretrained/demo.pt --data runs/choice --out runs/wpnp_choice
+
+The timings share one process and one pass over the images, but ``wpnp``'s ratio to ``B-10`` is
+measured by ``tests/benchmarks/test_bench_wpnp.py``. A developer tool: it is not installed with
+the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from e2e_segpose.data.bop_dataset import BopDataset
+from e2e_segpose.data.checks import SizeCheckedSamples
+from e2e_segpose.evaluate import evaluate
+from e2e_segpose.fusion.types import FusionConfig
+from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
+from e2e_segpose.trained import load_trained
+
+GRID = [
+    ("l2", 1.0, False, 0.0, 0, 1.0),
+    ("l2", 1.0, False, 0.0, 20, 1.0),
+    ("cauchy", 2.0, False, 0.0, 0, 1.0),
+    ("cauchy", 1.0, False, 0.0, 20, 1.0),
+    ("cauchy", 2.0, False, 0.0, 20, 1.0),
+    ("cauchy", 2.0, False, 0.0, 10, 1.0),
+    ("cauchy", 2.0, False, 0.0, 40, 1.0),
+    ("cauchy", 2.0, False, 0.0, 20, 2.0),
+    ("cauchy", 2.0, False, 0.0, 20, 4.0),
+    ("cauchy", 2.0, False, 0.0, 0, 4.0),
+    ("cauchy", 2.0, False, 0.0, 0, 8.0),
+    ("cauchy", 0.06, True, 0.0, 20, 1.0),
+    ("cauchy", 0.06, True, 0.0, 20, 4.0),
+    ("huber", 2.0, False, 0.0, 20, 4.0),
+]
+"""``(wpnp_kernel, wpnp_threshold, wpnp_adaptive, wpnp_min_confidence, wpnp_top, wpnp_weight_power)`` per row."""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", help="trained checkpoint (e.g. train/pretrained/demo.pt)")
+    parser.add_argument("--data", required=True, help="BOP dataset root of the choice split")
+    parser.add_argument("--split", default="test", help="split to score (default test)")
+    parser.add_argument("--out", required=True, help="folder for wpnp_choice.csv / .md")
+    parser.add_argument("--batch-size", type=int, default=8, help="images per network pass (default 8)")
+    args = parser.parse_args()
+
+    torch.manual_seed(0)
+    dataset = BopDataset(args.data, args.split)
+    trained = load_trained(args.checkpoint, dataset.objects, device="cpu")
+    base = FusionConfig()
+    configs = [
+        replace(base, wpnp_kernel=k, wpnp_threshold=t, wpnp_adaptive=a, wpnp_min_confidence=c, wpnp_top=n, wpnp_weight_power=p)
+        for k, t, a, c, n, p in GRID
+    ]
+    evaluations = evaluate(
+        trained.network,
+        SizeCheckedSamples(dataset, trained.recipe.data.image_size),
+        trained.objects,
+        input_size=trained.recipe.data.input_size,
+        strategies=["B-10", "wpnp"],
+        configs=configs,
+        canonical_symmetric=trained.recipe.data.canonical_symmetric,
+        batch_size=args.batch_size,
+    )
+    rows = []
+    for (kind, threshold, adaptive, floor, top, power), evaluation in zip(GRID, evaluations):
+        start, refined = evaluation.strategies["B-10"], evaluation.strategies["wpnp"]
+        paired = paired_comparison(start.results, refined.results)
+        average = results_table(refined.results).average
+        rows.append(
+            {
+                "kernel": kind,
+                "threshold": threshold,
+                "adaptive": adaptive,
+                "min confidence": floor,
+                "top": top,
+                "power": power,
+                "REP-5px": round(average.rep_5px, 2),
+                "ADD-0.1d": round(average.add_01d, 2),
+                "B-10 REP-5px": round(results_table(start.results).average.rep_5px, 2),
+                "B-10 ADD-0.1d": round(results_table(start.results).average.add_01d, 2),
+                "posed": average.detected,
+                "depth est/gt": round(median_depth_ratio(refined.results) or 0.0, 4),
+                "gained": paired.gained,
+                "lost": paired.lost,
+                "McNemar p": round(paired.p_value, 4),
+                "wpnp ms/object": round(refined.fusion_ms_per_object, 3),
+                "B-10 ms/object": round(start.fusion_ms_per_object, 3),
+            }
+        )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "wpnp_choice.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    table = markdown_table(list(rows[0]), [list(row.values()) for row in rows])
+    (out / "wpnp_choice.md").write_text(
+        f"`{args.checkpoint}` on `{args.data}` split `{args.split}` ({evaluations[0].images} images), "
+        "authors' thresholds; `wpnp` settings per row (`FusionConfig.wpnp_*`), gained/lost: ADD-0.1d "
+        "against B-10 on the same instances.\n\n" + table
+    )
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
