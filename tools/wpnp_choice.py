@@ -64,10 +64,8 @@ def main() -> None:
     dataset = BopDataset(args.data, args.split)
     trained = load_trained(args.checkpoint, dataset.objects, device="cpu")
     base = FusionConfig()
-    configs = [
-        replace(base, wpnp_kernel=k, wpnp_threshold=t, wpnp_adaptive=a, wpnp_min_confidence=c, wpnp_top=n, wpnp_weight_power=p)
-        for k, t, a, c, n, p in GRID
-    ]
+    fields = ("wpnp_kernel", "wpnp_threshold", "wpnp_adaptive", "wpnp_min_confidence", "wpnp_top", "wpnp_weight_power")
+    configs = [replace(base, **dict(zip(fields, row))) for row in GRID]
     evaluations = evaluate(
         trained.network,
         SizeCheckedSamples(dataset, trained.recipe.data.image_size),

@@ -113,6 +113,8 @@ class FusionConfig:
         wpnp_adaptive: the threshold relative to each instance's scale
             (:func:`e2e_segpose.layers.robust.adaptive_threshold`).
         wpnp_min_confidence: ``wpnp`` candidates with a lower confidence get weight 0.
+        wpnp_top: per keypoint, only its ``wpnp_top`` most confident candidates (0: all).
+        wpnp_weight_power: the weights are the confidences to this power (then normalised).
     """
 
     class_threshold: float = 0.3
@@ -151,9 +153,13 @@ class FusionConfig:
         if self.wpnp_kernel not in KERNELS:
             raise ValueError(f"wpnp_kernel must be one of {KERNELS}, got {self.wpnp_kernel!r}")
         try:
-            self.wpnp_robust
+            RobustKernel("huber", self.wpnp_threshold, self.wpnp_adaptive)
         except ValueError as error:
             raise ValueError(f"wpnp_threshold / wpnp_adaptive: {error}") from None
+        if isinstance(self.wpnp_top, bool) or not isinstance(self.wpnp_top, int) or self.wpnp_top < 0:
+            raise ValueError(f"wpnp_top must be an int >= 0 (0: every candidate), got {self.wpnp_top!r}")
+        if not self.wpnp_weight_power > 0:
+            raise ValueError(f"wpnp_weight_power must be > 0, got {self.wpnp_weight_power}")
 
     @property
     def wpnp_robust(self) -> RobustKernel | None:
