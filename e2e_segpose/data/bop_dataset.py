@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from e2e_segpose.data.bop_files import read_json
-from e2e_segpose.data.bop_models import read_models
+from e2e_segpose.data.bop_models import model_diameters, read_models
 from e2e_segpose.data.bop_scene import (
     ImageRecord,
     SceneWriter,
@@ -32,6 +32,7 @@ from e2e_segpose.data.bop_scene import (
 from e2e_segpose.data.checks import check_sample
 from e2e_segpose.data.image_io import read_image, read_mask
 from e2e_segpose.data.sample import Instance, Sample
+from e2e_segpose.data.units import check_instance_sizes
 from e2e_segpose.objects import ObjectModel
 
 __all__ = ["BopDataset", "write_split"]
@@ -63,7 +64,9 @@ class BopDataset(Sequence[Sample]):
         targets: optional BOP targets file (e.g. ``ROOT/test_targets_bop19.json``): only the
             images it lists are kept.
 
-    Without ``scene_gt_info.json`` instances get ``visib_fract = 1.0`` (unknown).
+    Without ``scene_gt_info.json`` instances get ``visib_fract = 1.0`` (unknown). When the models
+    folder has a ``models_info.json``, every annotated translation is checked against its object's
+    diameter and the camera (:func:`~e2e_segpose.data.units.check_instance_sizes`).
     """
 
     def __init__(
@@ -93,6 +96,9 @@ class BopDataset(Sequence[Sample]):
         if targets is not None:
             keep = _read_targets(Path(targets))
             records = [r for r in records if (r.scene_id, r.im_id) in keep]
+        models_info = self.root / models_subdir / "models_info.json"
+        if models_info.is_file():
+            check_instance_sizes(records, model_diameters(models_info.parent))
         self._records = records
 
     @cached_property

@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 
 from e2e_segpose.data.bop_files import MM_PER_M, atomic_write_bytes, read_json, write_json_atomic
+from e2e_segpose.data.units import check_diameter_mm, check_mesh_extent
 from e2e_segpose.objects import DEFAULT_NUM_POINTS, ObjectModel
 from e2e_segpose.symmetry import SymmetryAxis
 
-__all__ = ["copy_models", "read_models", "write_models"]
+__all__ = ["copy_models", "model_diameters", "read_models", "write_models"]
 
 
 def _continuous_axis(path: Path, obj_id: int, entries: list) -> SymmetryAxis | None:
@@ -50,6 +51,7 @@ def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, boo
     diameter = value.get("diameter")
     if not isinstance(diameter, (int, float)) or not np.isfinite(diameter) or diameter <= 0:
         raise ValueError(f"{path}: object {obj_id} needs a positive 'diameter' (mm), got {diameter!r}")
+    check_diameter_mm(path, obj_id, float(diameter))
     sym = []
     for name in ("symmetries_discrete", "symmetries_continuous"):
         entries = value.get(name, [])
@@ -57,6 +59,21 @@ def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, boo
             raise ValueError(f"{path}: object {obj_id}: {name!r} must be a list")
         sym.extend(entries)
     return obj_id, float(diameter), bool(sym), _continuous_axis(path, obj_id, value.get("symmetries_continuous", []))
+
+
+def _model_info(models_dir: Path) -> tuple[Path, dict[str, Any]]:
+    """The path of ``models_dir/models_info.json`` and its table (a non-empty mapping)."""
+    info_path = models_dir / "models_info.json"
+    info = read_json(info_path)
+    if not isinstance(info, dict) or not info:
+        raise ValueError(f"{info_path} must map object ids to model info, got {type(info).__name__}")
+    return info_path, info
+
+
+def model_diameters(models_dir: str | Path) -> dict[int, float]:
+    """``obj_id -> diameter`` in metres from ``models_dir/models_info.json`` (checked; meshes not read)."""
+    info_path, info = _model_info(Path(models_dir))
+    return {e[0]: e[1] / MM_PER_M for e in (_model_info_entry(info_path, k, v) for k, v in info.items())}
 
 
 def read_models(
@@ -81,33 +98,32 @@ def read_models(
 
     Raises:
         FileNotFoundError: the folder, ``models_info.json`` or a PLY file is missing.
-        ValueError: ``models_info.json`` is malformed or a PLY is unreadable.
+        ValueError: ``models_info.json`` is malformed, a PLY is unreadable, or a diameter or a mesh is not
+            a plausible size in millimetres (:mod:`e2e_segpose.data.units`).
     """
     models_dir = Path(models_dir)
     if not models_dir.is_dir():
         raise FileNotFoundError(f"models folder not found: {models_dir}")
-    info_path = models_dir / "models_info.json"
-    info = read_json(info_path)
-    if not isinstance(info, dict) or not info:
-        raise ValueError(f"{info_path} must map object ids to model info, got {type(info).__name__}")
+    info_path, info = _model_info(models_dir)
     entries = sorted((_model_info_entry(info_path, key, value) for key, value in info.items()), key=lambda e: e[0])
     stored_names = {int(key): str(value["name"]) for key, value in info.items() if isinstance(value.get("name"), str)}
     models = []
     for obj_id, diameter_mm, has_sym, axis in entries:
         symmetric = has_sym if symmetric_ids is None else obj_id in symmetric_ids
         name = (names or {}).get(obj_id) or stored_names.get(obj_id, f"obj_{obj_id:06d}")
-        models.append(
-            ObjectModel.load(
-                models_dir / f"obj_{obj_id:06d}.ply",
-                obj_id,
-                name,
-                unit_scale=1.0 / MM_PER_M,
-                symmetric=symmetric,
-                symmetry_axis=axis,
-                diameter=diameter_mm / MM_PER_M,
-                num_points=num_points,
-            )
+        path = models_dir / f"obj_{obj_id:06d}.ply"
+        model = ObjectModel.load(
+            path,
+            obj_id,
+            name,
+            unit_scale=1.0 / MM_PER_M,
+            symmetric=symmetric,
+            symmetry_axis=axis,
+            diameter=diameter_mm / MM_PER_M,
+            num_points=num_points,
         )
+        check_mesh_extent(path, obj_id, model.mesh.vertices * MM_PER_M, diameter_mm)
+        models.append(model)
     return models
 
 

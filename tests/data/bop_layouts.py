@@ -131,8 +131,8 @@ def write_lmo(tmp_path: Path, rng: np.random.Generator) -> tuple[Path, dict]:
 def write_ycbv(tmp_path: Path, rng: np.random.Generator) -> tuple[Path, dict]:
     """``tmp_path/ycbv``: ``test``, ``train_real`` (two cameras) and ``train_pbr`` (JPEG) splits."""
     root = tmp_path / "ycbv"
-    _models(root / "models", {1: {"diameter": 172.063}, 2: {"diameter": 269.573}})
-    _models(root / "models_fine", {1: {"diameter": 172.1}, 2: {"diameter": 269.6}})
+    _models(root / "models", {1: {"diameter": 172.063}, 2: {"diameter": 119.573}})
+    _models(root / "models_fine", {1: {"diameter": 172.1}, 2: {"diameter": 119.6}})
     _dump(
         root / "camera_uw.json",
         {"fx": 1066.778, "fy": 1067.487, "cx": 312.9869, "cy": 241.3109, "width": 640, "height": 480},
