@@ -183,6 +183,24 @@ def test_a_dataset_of_other_objects_is_refused(trained, tiny_root, tmp_path, cap
     assert "checkpoint's object" in err and "1 (can)" in err
 
 
+def test_a_dataset_whose_meshes_are_swapped_is_refused_naming_the_object(trained, tiny_root, tmp_path, capsys):
+    other = tmp_path / "swapped"
+    shutil.copytree(tiny_root, other)
+    info_path = other / "models" / "models_info.json"
+    info = json.loads(info_path.read_text())
+    first, second = sorted(info, key=int)[:2]
+    info[first], info[second] = info[second], info[first]
+    info_path.write_text(json.dumps(info))
+    plys = [other / "models" / f"obj_{int(i):06d}.ply" for i in (first, second)]
+    plys[0].rename(other / "models" / "swap.ply")
+    plys[1].rename(plys[0])
+    (other / "models" / "swap.ply").rename(plys[1])
+    out = tmp_path / "e"
+    assert main(["eval", str(trained), "--data", str(other), "--split", "train", "--out", str(out)]) == 2
+    assert f"error: object {first} (" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained, tiny_root, tmp_path, capsys):
     recipe = tmp_path / "e2e_tiny.toml"
     recipe.write_text(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -30,3 +32,18 @@ def test_load_trained_pairs_the_classes_with_the_dataset_under_the_recipe(object
     assert trained.recipe == recipe and trained.recipe.data.input_size == (320, 608)
     assert not trained.network.training and trained.network.num_objects == 2
     assert all(p.device == torch.device("cpu") for p in trained.network.parameters())
+
+
+def test_match_objects_refuses_meshes_swapped_under_the_same_ids(objects):
+    records = [ObjectRecord.of(objects[0]), ObjectRecord.of(objects[4])]
+    swapped = [replace(objects[4], obj_id=1), replace(objects[0], obj_id=5)]
+    with pytest.raises(ValueError, match=r"^object 1 \(.*\): the dataset's model has diameter .* the checkpoint's"):
+        match_objects(records, swapped)
+    moved = replace(objects[0], keypoints=objects[0].keypoints * 1.2)  # same diameter, other keypoints
+    with pytest.raises(ValueError, match=r"^object 1 \(.*\): the dataset's model has keypoints up to"):
+        match_objects(records[:1], [moved])
+
+
+def test_match_objects_refuses_symmetric_ids_that_name_no_object(objects):
+    with pytest.raises(ValueError, match=r"symmetric_ids \[42\] name no object of the data"):
+        match_objects([ObjectRecord.of(objects[0])], objects, symmetric_ids=[1, 42])
