@@ -201,6 +201,20 @@ def test_a_dataset_whose_meshes_are_swapped_is_refused_naming_the_object(trained
     assert not out.exists()
 
 
+def test_eval_warns_once_per_annotated_id_without_a_model(trained, tiny_root, tmp_path):
+    other = tmp_path / "unknown"
+    shutil.copytree(tiny_root, other)
+    [gt_path] = (other / "train").glob("*/scene_gt.json")
+    gt = json.loads(gt_path.read_text())
+    for instances in gt.values():
+        instances[0]["obj_id"] = 99
+    gt_path.write_text(json.dumps(gt))
+    args = ["eval", str(trained), "--data", str(other), "--split", "train", "--out", str(tmp_path / "e")]
+    with pytest.warns(UserWarning, match=f"{len(gt)} instance\\(s\\) of obj_id 99 have no model") as caught:
+        assert main(args + ["--strategies", "NF"]) == 0
+    assert len([w for w in caught if "obj_id 99" in str(w.message)]) == 1
+
+
 def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained, tiny_root, tmp_path, capsys):
     recipe = tmp_path / "e2e_tiny.toml"
     recipe.write_text(

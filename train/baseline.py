@@ -30,7 +30,7 @@ from e2e_segpose.model.checkpoint import Camera, Checkpoint, ObjectRecord
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.recipe import OptimConfig, Recipe
 from e2e_segpose.train import distributed
-from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate
+from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate, training_split
 from e2e_segpose.train.loop import CHECKPOINT_NAME, TrainingRun, fit
 
 __all__ = [
@@ -194,9 +194,11 @@ def train_baseline(
     which the others then read.
 
     Raises:
-        ValueError: no images, objects without the recipe's keypoints, images of another size than
-            the recipe's, or under ``torchrun`` a ``--device`` that does not fit it or a split with
-            fewer images than processes x batch_size (:func:`~e2e_segpose.train.distributed.check_shard_batch`).
+        FileNotFoundError: the recipe's split is missing (:func:`~e2e_segpose.train.dataset.training_split`).
+        ValueError: no images, no visible instance, objects without the recipe's keypoints, images of
+            another size than the recipe's (:func:`~e2e_segpose.train.dataset.check_training_data`),
+            or under ``torchrun`` a ``--device`` that does not fit it or a split with fewer images
+            than processes x batch_size (:func:`~e2e_segpose.train.distributed.check_shard_batch`).
     """
     with distributed.process_group(device) as dev:
         return _train(recipe, Path(data_root), Path(out_dir), resume=resume, dev=dev, init=init)
@@ -206,17 +208,15 @@ def _train(
     recipe: Recipe, data_root: Path, out_dir: Path, *, resume: bool, dev: torch.device, init: str | Path | None
 ) -> list[dict[str, float]]:
     """:func:`train_baseline` on device ``dev``, in this process's place of the process group (if any)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(recipe.seed)
-    samples = BopDataset(data_root, recipe.data.split)
+    samples = training_split(recipe, data_root)
     objects = samples.objects
-    if len(samples) == 0:
-        raise ValueError(f"no training images in {Path(data_root) / recipe.data.split}")
     bad = [o.name for o in objects if o.num_keypoints != recipe.model.num_keypoints]
     if bad:
         raise ValueError(
             f"objects {bad} do not have recipe [model] num_keypoints = {recipe.model.num_keypoints} keypoints"
         )
+    out_dir.mkdir(parents=True, exist_ok=True)
     dataset = TrainingSet(samples, objects, recipe)
     distributed.check_shard_batch(len(dataset), recipe.optim.batch_size)
     class_weights = distributed.main_first(lambda: training_class_weights(dataset, out_dir / "class_weights.json"))

@@ -4,20 +4,86 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from e2e_segpose.data.augment import Augmenter
-from e2e_segpose.data.checks import check_image_size
+from e2e_segpose.data.bop_dataset import BopDataset
+from e2e_segpose.data.checks import check_image_size, warn_unmodelled_ids
 from e2e_segpose.data.resize import resize_sample
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.data.targets import make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.recipe import Recipe
+from e2e_segpose.trained import check_symmetric_ids
 
-__all__ = ["TrainingSet", "TrainingBatch", "collate"]
+__all__ = ["TrainingSet", "TrainingBatch", "collate", "training_split", "check_training_data"]
+
+
+def _synth_hint(recipe: Recipe) -> str:
+    """The ``segpose synth`` flags that write a split this recipe trains on."""
+    data = recipe.data
+    return f"segpose synth --split {data.split} --width {data.image_width} --height {data.image_height}"
+
+
+def training_split(recipe: Recipe, data_root: str | Path) -> BopDataset:
+    """The recipe's training split ``data_root/<[data] split>``, checked by :func:`check_training_data`.
+
+    Raises:
+        FileNotFoundError: the split folder is missing (the message lists the splits present and
+            the ``segpose synth`` flags that write the recipe's).
+        ValueError: see :func:`check_training_data`.
+    """
+    root = Path(data_root)
+    split_dir = root / recipe.data.split
+    if not split_dir.is_dir():
+        present = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models") if root.is_dir() else []
+        raise FileNotFoundError(
+            f"recipe {recipe.name!r} trains on split {recipe.data.split!r}, but {split_dir} does not exist "
+            f"(splits present: {', '.join(present) or 'none'}); synthetic data for it: {_synth_hint(recipe)}"
+        )
+    samples = BopDataset(root, recipe.data.split)
+    check_training_data(samples, samples.objects, recipe)
+    return samples
+
+
+def check_training_data(samples: BopDataset, objects: Sequence[ObjectModel], recipe: Recipe) -> None:
+    """Refuse a split that gives nothing to learn or does not fit the recipe, before anything is written.
+
+    Warns once per annotated object id without a model in ``objects`` (those instances are left out).
+
+    Raises:
+        ValueError: no image; no annotated instance of ``objects``, or none with a visible pixel
+            (``visib_fract > 0``); the recipe's ``symmetric_ids`` name no object of the data; the first
+            image is not the recipe's ``image_width x image_height`` (the message gives the
+            ``segpose synth`` flags that fit).
+    """
+    where = samples.split_dir
+    if len(samples) == 0:
+        raise ValueError(f"no training images in {where}")
+    ids = {o.obj_id for o in objects}
+    if recipe.data.symmetric_ids is not None:
+        check_symmetric_ids(recipe.data.symmetric_ids, ids)
+    warn_unmodelled_ids(samples.annotated_ids(), ids, str(where))
+    annotated = sum(n for obj_id, n in samples.annotated_ids().items() if obj_id in ids)
+    if annotated == 0:
+        raise ValueError(f"{where}: scene_gt.json lists no instance of the objects {sorted(ids)}: nothing to learn")
+    if not any(obj_id in ids for obj_id in samples.annotated_ids(visible=True)):
+        raise ValueError(
+            f"{where}: none of its {annotated} instances has a visible pixel (every visib_fract is 0 in "
+            "scene_gt_info.json): nothing to learn"
+        )
+    first = samples[0]
+    expected = (recipe.data.image_width, recipe.data.image_height)
+    if first.size != expected:
+        raise ValueError(
+            f"{where}: images are {first.size[0]}x{first.size[1]}, but recipe {recipe.name!r} expects "
+            f"{expected[0]}x{expected[1]} ([data] image_width / image_height); synthetic data for it: "
+            f"{_synth_hint(recipe)}"
+        )
 
 
 @dataclass

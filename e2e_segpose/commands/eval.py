@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from e2e_segpose.data.bop_dataset import BopDataset
-    from e2e_segpose.data.checks import SizeCheckedSamples
+    from e2e_segpose.data.checks import SizeCheckedSamples, warn_unmodelled_ids
     from e2e_segpose.device import select_device
     from e2e_segpose.evaluate import evaluate, write_bop_files, write_report
     from e2e_segpose.fusion.types import FusionConfig
@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     device = select_device(args.device)
     dataset = BopDataset(args.data, args.split)
     trained = load_trained(args.checkpoint, dataset.objects, device=str(device))
+    warn_unmodelled_ids(dataset.annotated_ids(), [o.obj_id for o in trained.objects], str(dataset.split_dir))
     samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size, args.max_images)
     [evaluation] = evaluate(
         trained.network,

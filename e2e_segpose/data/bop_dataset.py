@@ -12,6 +12,7 @@ Units are converted at this boundary: millimetres in the files, metres in :class
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from functools import cached_property
 from pathlib import Path
@@ -110,6 +111,15 @@ class BopDataset(Sequence[Sample]):
     def image_ids(self) -> list[tuple[int, int]]:
         """``(scene_id, im_id)`` of every item, in order."""
         return [(r.scene_id, r.im_id) for r in self._records]
+
+    def annotated_ids(self, *, visible: bool = False) -> Counter[int]:
+        """``obj_id -> number of annotated instances`` over the split's images, as ``scene_gt.json`` lists
+        them (``obj_ids`` and ``min_visib_fract`` not applied; no image decoded).
+
+        Args:
+            visible: count only the instances with ``visib_fract > 0``.
+        """
+        return Counter(gt.obj_id for rec in self._records for gt in rec.gts if not visible or gt.visib_fract > 0)
 
     def __len__(self) -> int:
         return len(self._records)

@@ -5,13 +5,21 @@ Each raises ``ValueError`` naming the argument or field it rejects.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
 from e2e_segpose.data.sample import Sample
 
-__all__ = ["check_intrinsics", "check_pose", "check_sample", "check_image_size", "SizeCheckedSamples"]
+__all__ = [
+    "check_intrinsics",
+    "check_pose",
+    "check_sample",
+    "check_image_size",
+    "SizeCheckedSamples",
+    "warn_unmodelled_ids",
+]
 
 
 def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
@@ -79,3 +87,26 @@ class SizeCheckedSamples(Sequence[Sample]):
         if not -self.length <= index < self.length:
             raise IndexError(index)
         return check_image_size(self.samples[index % self.length], self.expected)
+
+
+def warn_unmodelled_ids(counts: Mapping[int, int], known: Iterable[int], where: str) -> list[int]:
+    """Warn once per annotated object id that is not among ``known``: its instances are left out.
+
+    Args:
+        counts: ``obj_id -> number of annotated instances`` (e.g. ``BopDataset.annotated_ids()``).
+        known: the ids of the objects in use (the network's, the training's).
+        where: what holds the annotations (a split folder), for the message.
+
+    Returns:
+        The unknown ids, sorted.
+    """
+    known = set(known)
+    unknown = sorted(set(counts) - known)
+    for obj_id in unknown:
+        warnings.warn(
+            f"{where}: {counts[obj_id]} instance(s) of obj_id {obj_id} have no model among the objects in use "
+            f"{sorted(known)}; they are left out",
+            UserWarning,
+            stacklevel=2,
+        )
+    return unknown
