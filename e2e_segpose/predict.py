@@ -15,12 +15,25 @@ from e2e_segpose.data.resize import resize_intrinsics
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.estimate import infer, score
 from e2e_segpose.fusion.types import FusionConfig
+from e2e_segpose.geometry import check_camera_matrix
 from e2e_segpose.model import SegPoseNet, load_checkpoint
 from e2e_segpose.model.checkpoint import ObjectRecord
 from e2e_segpose.objects import bbox_corners
 from e2e_segpose.visualize import TruthOutline, figure_row
 
 __all__ = ["Predictor"]
+
+
+def _check_image_size(image_size: object) -> tuple[int, int]:
+    """``image_size`` as ``(W, H)`` positive integers, or ``ValueError`` naming it."""
+    try:
+        width, height = image_size  # type: ignore[misc]
+        valid = all(int(v) == v and v > 0 for v in (width, height))
+    except (TypeError, ValueError):
+        valid = False
+    if not valid:
+        raise ValueError(f"image_size must be (W, H), two positive integers, got {image_size!r}")
+    return int(width), int(height)
 
 
 @dataclass
@@ -51,7 +64,18 @@ class Predictor:
         image_size: tuple[int, int] | None = None,
         device: str = "cpu",
     ) -> "Predictor":
-        """Load ``path``; the camera defaults to the training images' (stored in the checkpoint)."""
+        """Load ``path``; the camera defaults to the training images' (stored in the checkpoint).
+
+        Args:
+            path: one of our checkpoints.
+            K: ``(3, 3)`` pinhole camera of the images (:func:`e2e_segpose.geometry.check_camera_matrix`).
+            image_size: ``(W, H)`` of the images ``K`` refers to, positive integers.
+            device: where the network runs.
+
+        Raises:
+            ValueError: ``K`` is not a pinhole camera matrix, ``image_size`` is not two positive
+                integers, or only one of them is given.
+        """
         checkpoint = load_checkpoint(path, map_location=device)
         if K is None:
             if image_size is not None:
@@ -67,8 +91,8 @@ class Predictor:
             checkpoint.network.to(device).for_inference(),
             list(checkpoint.objects),
             checkpoint.recipe.data.input_size,
-            np.asarray(K, dtype=np.float64),
-            tuple(image_size),
+            check_camera_matrix(K, "K"),
+            _check_image_size(image_size),
             torch.device(device),
         )
 

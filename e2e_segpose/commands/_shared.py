@@ -99,7 +99,9 @@ def probability(text: str) -> float:
 
 
 def camera(text: str) -> tuple[float, float, float, float]:
-    """``fx,fy,cx,cy`` in pixels: finite, with ``fx, fy > 0``."""
+    """``fx,fy,cx,cy`` in pixels: a pinhole camera (:func:`e2e_segpose.geometry.check_camera_matrix`)."""
+    from e2e_segpose.geometry import check_camera_matrix, intrinsics_matrix
+
     parts = text.split(",")
     try:
         fx, fy, cx, cy = (float(v) for v in parts)
@@ -107,10 +109,10 @@ def camera(text: str) -> tuple[float, float, float, float]:
         raise argparse.ArgumentTypeError(
             f"expected FX,FY,CX,CY (four comma-separated numbers), got {text!r}"
         ) from None
-    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
-        raise argparse.ArgumentTypeError(f"fx, fy, cx, cy must be finite, got {text!r}")
-    if fx <= 0 or fy <= 0:
-        raise argparse.ArgumentTypeError(f"the focal lengths fx and fy must be positive, got {text!r}")
+    try:
+        check_camera_matrix(intrinsics_matrix(fx, fy, cx, cy), f"FX,FY,CX,CY {text!r}")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return fx, fy, cx, cy
 
 

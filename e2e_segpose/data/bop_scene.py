@@ -28,6 +28,7 @@ import numpy as np
 
 from e2e_segpose.data.bop_files import MM_PER_M, atomic_write_bytes, read_json, write_json_atomic
 from e2e_segpose.data.image_io import IMAGE_EXTENSIONS, encode_image, encode_mask
+from e2e_segpose.geometry import check_camera_matrix
 
 __all__ = [
     "GtRecord",
@@ -73,10 +74,11 @@ def _camera_entry(K: np.ndarray) -> dict[str, Any]:
 
 
 def _parse_camera(path: Path, im_id: int, cam: Any) -> np.ndarray:
-    """The ``(3, 3)`` camera matrix of one ``scene_camera.json`` image (other keys are ignored)."""
+    """The ``(3, 3)`` pinhole camera matrix of one ``scene_camera.json`` image (other keys are ignored)."""
     if not isinstance(cam, dict):
         raise ValueError(f"{path}: image {im_id} must be an object with 'cam_K'")
-    return _numbers(path, f"image {im_id} cam_K", cam.get("cam_K"), 9).reshape(3, 3)
+    K = _numbers(path, f"image {im_id} cam_K", cam.get("cam_K"), 9).reshape(3, 3)
+    return check_camera_matrix(K, f"{path}: image {im_id} cam_K")
 
 
 def gt_entry(obj_id: int, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:

@@ -11,6 +11,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from e2e_segpose.data.sample import Sample
+from e2e_segpose.geometry import check_camera_matrix
 
 __all__ = [
     "check_intrinsics",
@@ -23,13 +24,9 @@ __all__ = [
 
 
 def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
-    """Return ``K`` as a float64 ``(3, 3)`` camera matrix, or raise ValueError naming ``name``."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise ValueError(f"{name} must be a finite (3, 3) camera matrix, got shape {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
-        raise ValueError(f"{name} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
-    return K
+    """Return ``K`` as a float64 ``(3, 3)`` pinhole camera matrix, or raise ValueError naming ``name``
+    (:func:`e2e_segpose.geometry.check_camera_matrix`)."""
+    return check_camera_matrix(K, name)
 
 
 def check_pose(R: np.ndarray, t: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from e2e_segpose.geometry import check_camera_matrix
 from e2e_segpose.model.output import SegPoseOutput
 
 __all__ = [
@@ -42,14 +43,27 @@ def check_output(output: SegPoseOutput) -> tuple[int, int, int]:
     return b, c, n
 
 
-def pixel_scale(image_size: tuple[float, float], like: torch.Tensor) -> torch.Tensor:
+def pixel_scale(
+    image_size: tuple[float, float], like: torch.Tensor, grid_size: tuple[int, int] | None = None
+) -> torch.Tensor:
     """``(2,)`` tensor ``(W, H)`` on ``like``'s device and dtype, after checking ``image_size``.
+
+    With the network's ``grid_size = (S_h, S_w)``, an image that is portrait where the grid is
+    landscape (or the reverse) is refused: ``image_size`` was most likely given as ``(H, W)``.
+    A square image or grid cannot tell, and passes.
 
     Built by two fills on the device rather than copied from the host, so that it does not wait
     for the device's queued work.
     """
     if len(image_size) != 2 or not all(math.isfinite(v) and v > 0 for v in map(float, image_size)):
         raise ValueError(f"image_size must be (W, H) with positive sizes, got {image_size!r}")
+    if grid_size is not None:
+        (width, height), (s_h, s_w) = map(float, image_size), grid_size
+        if (width - height) * (s_w - s_h) < 0:
+            raise ValueError(
+                f"image_size (W, H) = {tuple(image_size)} is {'portrait' if height > width else 'landscape'} "
+                f"but the network's grid of {s_h} x {s_w} cells (rows x columns) is not: pass (W, H), not (H, W)"
+            )
     return torch.stack([like.new_full((), float(image_size[0])), like.new_full((), float(image_size[1]))])
 
 
@@ -95,8 +109,12 @@ def as_tensor(
 
 
 def batch_cameras(camera_K: np.ndarray | torch.Tensor, batch: int) -> torch.Tensor:
-    """``(B, 3, 3)`` float64 CPU intrinsics from ``(3, 3)`` or ``(B, 3, 3)``."""
+    """``(B, 3, 3)`` float64 CPU pinhole intrinsics from ``(3, 3)`` or ``(B, 3, 3)``
+    (:func:`e2e_segpose.geometry.check_camera_matrix`)."""
     shape = tuple(camera_K.shape) if hasattr(camera_K, "shape") else np.shape(camera_K)
     if shape == (3, 3):
-        return as_tensor(camera_K, "camera_K", (3, 3), "cpu").double().expand(batch, 3, 3)
-    return as_tensor(camera_K, "camera_K", (batch, 3, 3), "cpu").double()
+        cameras = as_tensor(camera_K, "camera_K", (3, 3), "cpu").double().expand(batch, 3, 3)
+    else:
+        cameras = as_tensor(camera_K, "camera_K", (batch, 3, 3), "cpu").double()
+    check_camera_matrix(cameras, "camera_K", batched=True)
+    return cameras

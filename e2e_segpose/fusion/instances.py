@@ -78,7 +78,7 @@ def detect_instances(
     """
     config = config or FusionConfig()
     batch, num_classes, _ = check_output(output)
-    scale = pixel_scale(image_size, output.kp_offsets)
+    scale = pixel_scale(image_size, output.kp_offsets, output.grid_size)
     s_h, s_w = output.grid_size
     with torch.no_grad():
         prob, labels = output.seg_probs().flatten(2).max(dim=1)  # (B, S_h * S_w)
@@ -121,7 +121,7 @@ def instance_from_cells(
         class_index: network class of the instance (1-based).
         image_size: ``(W, H)`` of the image the keypoints are expressed in, pixels.
     """
-    scale = pixel_scale(image_size, output.kp_offsets)
+    scale = pixel_scale(image_size, output.kp_offsets, output.grid_size)
     keypoints, confidences, centres = cell_candidates(output, image, cells)
     probs = output.seg_logits[image].flatten(1)[:, cells].softmax(dim=0)[class_index]
     return InstanceCells(class_index, output.grid_size, cells, keypoints * scale, confidences, probs, centres * scale)

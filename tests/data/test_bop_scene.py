@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.bop_scene import read_scene
 
 from bop_layouts import write_lmo
@@ -97,3 +98,13 @@ def test_rotations_rounded_as_bop_prints_them_are_read(lmo, digits):
     for im_id, record in records.items():
         for got, want in zip(record.gts, gt[str(im_id)]):
             np.testing.assert_array_equal(got.R, np.reshape(want["cam_R_m2c"], (3, 3)))
+
+
+def test_the_bop_reader_names_the_file_and_image_of_a_bad_camera(tmp_path, rng):
+    root, _ = write_lmo(tmp_path, rng)
+    path = root / "test" / "000002" / "scene_camera.json"
+    cameras = json.loads(path.read_text())
+    cameras["7"]["cam_K"][0] = 0.0
+    path.write_text(json.dumps(cameras))
+    with pytest.raises(ValueError, match=r"scene_camera\.json: image 7 cam_K must be a pinhole camera.*fx = 0"):
+        BopDataset(root, "test")
