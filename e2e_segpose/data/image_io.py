@@ -1,5 +1,7 @@
 """Image and mask files: read and encode in pairs (RGB images PNG / JPEG, masks 8-bit PNG of 0 / 255).
 
+:func:`read_image` takes 8- and 16-bit, RGB and grey files and returns 8-bit RGB.
+
 Readers decode the whole file at once, so a missing file raises ``FileNotFoundError`` and a
 truncated or corrupt one ``ValueError``, both naming the file. Encoders return the file's bytes;
 :func:`e2e_segpose.data.bop_scene.write_image_files` writes them atomically into a scene.
@@ -14,7 +16,7 @@ import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-__all__ = ["IMAGE_EXTENSIONS", "encode_image", "encode_mask", "read_image", "read_mask"]
+__all__ = ["IMAGE_EXTENSIONS", "SIXTEEN_BIT_MODES", "encode_image", "encode_mask", "read_image", "read_mask"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 """RGB image extensions looked for in a BOP scene's ``rgb/``, in this order."""
@@ -34,9 +36,37 @@ def _open_image(path: Path) -> Image.Image:
     return im
 
 
+SIXTEEN_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
+"""PIL modes of 16-bit (and 32-bit integer) grey images, which ``convert("RGB")`` would clip to white."""
+
+
+def _sixteen_bit_grey(path: Path, im: Image.Image) -> np.ndarray:
+    """A 16-bit grey image as ``(H, W, 3)`` uint8: the high byte of each value (as PIL reads 16-bit RGB)."""
+    values = np.asarray(im).astype(np.int64)
+    if values.min() < 0 or values.max() > 65535:
+        raise ValueError(
+            f"image {path}: integer grey values outside [0, 65535] (mode {im.mode}); expected 8 or 16 bits"
+        )
+    grey = (values >> 8).astype(np.uint8)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
 def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as ``(H, W, 3)`` uint8 RGB (grey, palette and RGBA are converted)."""
-    im = _open_image(Path(path))
+    """Read an image file as ``(H, W, 3)`` uint8 RGB.
+
+    Grey, palette and RGBA images are converted; 16-bit images are scaled to 8 bits (their high
+    byte), grey ones repeated over the three channels. Floating-point images are refused.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the file is not a decodable image, or holds floating-point or out-of-range values.
+    """
+    path = Path(path)
+    im = _open_image(path)
+    if im.mode in SIXTEEN_BIT_MODES:
+        return _sixteen_bit_grey(path, im)
+    if im.mode == "F":
+        raise ValueError(f"image {path} holds floating-point values (mode F); expected 8- or 16-bit RGB or grey")
     return np.asarray(im.convert("RGB") if im.mode != "RGB" else im, dtype=np.uint8)
 
 
