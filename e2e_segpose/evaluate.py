@@ -170,8 +170,8 @@ def oracle_truth(
     sample: Sample, objects: Sequence[ObjectModel], canonical: bool
 ) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """``(obj_id, R, t)`` of ``sample``'s instances for the oracle: with ``canonical``, objects with a
-    ``symmetry_axis`` in their canonical pose (the one their keypoint targets were made from)."""
-    axes = {o.obj_id: o.symmetry_axis for o in objects} if canonical else {}
+    ``symmetry`` in their canonical pose (the one their keypoint targets were made from)."""
+    axes = {o.obj_id: o.symmetry for o in objects} if canonical else {}
     R = np.array([np.asarray(inst.R, dtype=np.float64).reshape(3, 3) for inst in sample.instances]).reshape(-1, 3, 3)
     t = np.array([np.asarray(inst.t, dtype=np.float64).reshape(3) for inst in sample.instances]).reshape(-1, 3)
     R, t = canonical_poses(R, t, [axes.get(inst.obj_id) for inst in sample.instances])

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from e2e_segpose.symmetry import SymmetryAxis
+from e2e_segpose.symmetry import Symmetry, SymmetryAxis
 
 __all__ = ["ObjectModel", "bbox_corners", "mesh_diameter", "DEFAULT_NUM_POINTS"]
 
@@ -69,6 +69,10 @@ class ObjectModel:
             (``None`` otherwise, and always ``None`` when ``symmetric`` is false); training may then
             use canonical poses
             (:func:`e2e_segpose.symmetry.canonical_pose`).
+        symmetry: every symmetry training may remove with canonical poses: continuous axes,
+            discrete transforms (:class:`~e2e_segpose.symmetry.Symmetry`); built from
+            ``symmetry_axis`` when not given, and ``symmetry_axis`` is its first axis. ``None``
+            when ``symmetric`` is false.
     """
 
     obj_id: int
@@ -79,6 +83,7 @@ class ObjectModel:
     diameter: float
     symmetric: bool = False
     symmetry_axis: SymmetryAxis | None = None
+    symmetry: Symmetry | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("points", "keypoints"):
@@ -88,8 +93,17 @@ class ObjectModel:
                 raise ValueError(f"ObjectModel {self.name!r}: {name} must be an array (P, 3), got {got}")
         if not np.isfinite(self.diameter) or self.diameter <= 0:
             raise ValueError(f"ObjectModel {self.name!r}: diameter must be positive, got {self.diameter}")
-        if not self.symmetric and self.symmetry_axis is not None:  # an axis only means something if symmetric
+        if not self.symmetric:  # a symmetry only means something if symmetric
             object.__setattr__(self, "symmetry_axis", None)
+            object.__setattr__(self, "symmetry", None)
+        elif self.symmetry_axis is None:
+            if self.symmetry is not None and self.symmetry.axes:
+                object.__setattr__(self, "symmetry_axis", self.symmetry.axes[0])
+        elif self.symmetry is None:
+            object.__setattr__(self, "symmetry", Symmetry(axes=(self.symmetry_axis,)))
+        elif not self.symmetry.axes or self.symmetry.axes[0] is not self.symmetry_axis:  # a new first axis
+            axes = (self.symmetry_axis, *self.symmetry.axes[1:])
+            object.__setattr__(self, "symmetry", Symmetry(axes=axes, discrete=self.symmetry.discrete))
 
     @property
     def num_keypoints(self) -> int:
@@ -105,6 +119,7 @@ class ObjectModel:
         *,
         symmetric: bool = False,
         symmetry_axis: SymmetryAxis | None = None,
+        symmetry: Symmetry | None = None,
         diameter: float | None = None,
         keypoints: np.ndarray | None = None,
         num_points: int = DEFAULT_NUM_POINTS,
@@ -129,6 +144,7 @@ class ObjectModel:
             diameter=float(diameter) if diameter is not None else mesh_diameter(mesh.vertices),
             symmetric=bool(symmetric),
             symmetry_axis=symmetry_axis,
+            symmetry=symmetry,
         )
 
     @classmethod
@@ -143,7 +159,7 @@ class ObjectModel:
     ) -> "ObjectModel":
         """Load a PLY/OBJ mesh file; ``unit_scale`` converts file units to metres (BOP: mm -> 0.001).
 
-        Extra keyword arguments (``symmetric``, ``symmetry_axis``, ``diameter`` in metres, ``keypoints``,
+        Extra keyword arguments (``symmetric``, ``symmetry_axis``, ``symmetry``, ``diameter`` in metres, ``keypoints``,
         ``num_points``, ``seed``) go to :meth:`from_mesh`.
 
         Raises:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -11,7 +13,7 @@ from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.targets import make_grid_targets
 from e2e_segpose.evaluate import oracle_truth
 from e2e_segpose.geometry import project, transform_points
-from e2e_segpose.symmetry import SymmetryAxis, canonical_pose, canonical_poses
+from e2e_segpose.symmetry import Symmetry, SymmetryAxis, canonical_pose, canonical_poses, canonical_symmetric_pose
 
 
 @pytest.fixture
@@ -96,7 +98,7 @@ def test_canonical_poses_change_only_the_instances_with_an_axis(axis):
         np.testing.assert_allclose(t_c[i], t_i[0])
     np.testing.assert_array_equal(R_c[1], R[1])
     np.testing.assert_array_equal(t_c[1], t[1])
-    with pytest.raises(ValueError, match="axes"):
+    with pytest.raises(ValueError, match="symmetries: expected one per instance"):
         canonical_poses(R, t, [axis])
 
 
@@ -154,3 +156,93 @@ def test_oracle_truth_poses_symmetric_objects_canonically():
     for _, R_i, t_i in (plain[0], plain[1], canonical[1]):  # the asymmetric carton keeps its pose
         np.testing.assert_allclose(R_i, R)
         np.testing.assert_allclose(t_i, t)
+
+
+# ---------------------------------------------------------------------------------------------
+# discrete and full rotational symmetries
+
+
+def _transform(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+FLIP_Z = _transform(Rotation.from_euler("z", 180, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+FLIP_X_SHIFTED = _transform(Rotation.from_euler("x", 180, degrees=True).as_matrix(), [0.0, 0.0, 0.02])
+BOX_GROUP = np.stack([FLIP_Z, FLIP_X_SHIFTED, FLIP_Z @ FLIP_X_SHIFTED])  # the whole group but the identity, as BOP
+Z = SymmetryAxis(direction=np.array([0.0, 0.0, 1.0]), origin=np.array([0.0, 0.0, 0.01]))
+X = SymmetryAxis(direction=np.array([1.0, 0.0, 0.0]), origin=np.array([0.0, 0.0, 0.01]))
+
+
+def _apply(R, t, T):
+    """The pose ``(R R_s, t + R t_s)`` that renders as ``(R, t)`` under the symmetry ``T = [R_s | t_s]``."""
+    return R @ T[:3, :3], t + R @ T[:3, 3]
+
+
+def test_discrete_canonical_pose_is_the_equivalent_rotation_closest_to_the_identity():
+    R, t = _poses(20)
+    symmetry = Symmetry(discrete=BOX_GROUP)
+    R_c, t_c = canonical_symmetric_pose(R, t, symmetry)
+    for T in BOX_GROUP:
+        R2, t2 = _apply(R, t, T)
+        R2_c, t2_c = canonical_symmetric_pose(R2, t2, symmetry)
+        np.testing.assert_allclose(R2_c, R_c, atol=1e-12)
+        np.testing.assert_allclose(t2_c, t_c, atol=1e-12)
+    traces = [np.trace(_apply(R, t, T)[0], axis1=1, axis2=2) for T in (np.eye(4), *BOX_GROUP)]
+    np.testing.assert_allclose(np.trace(R_c, axis1=1, axis2=2), np.max(traces, axis=0))
+
+
+def test_full_rotational_symmetry_keeps_the_centre_and_drops_the_rotation():
+    R, t = _poses(6)
+    sphere = Symmetry(axes=(Z, X))
+    assert sphere.full and not Symmetry(axes=(Z, Z)).full
+    R_c, t_c = canonical_symmetric_pose(R, t, sphere)
+    np.testing.assert_allclose(R_c, np.broadcast_to(np.eye(3), R.shape))
+    np.testing.assert_allclose(t_c + Z.origin, R @ Z.origin + t)  # the centre stays where it was seen
+    other = Rotation.random(6, random_state=5).as_matrix()  # any rotation about the centre renders alike
+    R2, t2 = R @ other, t + np.einsum("iab,ib->ia", R, Z.origin - other @ Z.origin)
+    np.testing.assert_allclose(canonical_symmetric_pose(R2, t2, sphere)[1], t_c, atol=1e-12)
+
+
+def test_an_axis_with_a_flip_of_its_ends_takes_one_canonical_pose():
+    R, t = _poses(10)
+    can = Symmetry(axes=(Z,), discrete=FLIP_X_SHIFTED[None])
+    R_c, t_c = canonical_symmetric_pose(R, t, can)
+    for angle in (0.0, 1.3):
+        R_s, t_s = _symmetric_equivalent(*_apply(R, t, FLIP_X_SHIFTED), Z, angle)
+        R2_c, t2_c = canonical_symmetric_pose(R_s, t_s, can)
+        np.testing.assert_allclose(R2_c, R_c, atol=1e-9)
+        np.testing.assert_allclose(t2_c, t_c, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("symmetry", "equivalent"),
+    [
+        (Symmetry(discrete=FLIP_Z[None]), lambda R, t: _apply(R, t, FLIP_Z)),
+        (Symmetry(axes=(Z, X)), lambda R, t: (R @ Rotation.from_euler("xy", [40, 75], degrees=True).as_matrix(), t)),
+    ],
+    ids=["discrete", "full"],
+)
+def test_grid_targets_of_discrete_and_fully_symmetric_objects_follow_the_image(symmetry, equivalent):
+    carton = embedded_objects(num_points=200)[2]
+    centred = Symmetry(axes=tuple(replace(a, origin=np.zeros(3)) for a in symmetry.axes), discrete=symmetry.discrete)
+    model = replace(carton, symmetric=True, symmetry=centred)
+    R = Rotation.from_euler("xz", [100, 30], degrees=True).as_matrix()
+    t = np.array([0.01, -0.02, 0.6])
+    K = np.array([[300.0, 0, 80], [0, 300, 64], [0, 0, 1]])
+    centre = project(t[None], K)[0]
+    mask = np.zeros((128, 160), bool)
+    mask[int(centre[1]) - 20 : int(centre[1]) + 20, int(centre[0]) - 12 : int(centre[0]) + 12] = True
+
+    def targets(rotation, translation, canonical):
+        instance = Instance(obj_id=model.obj_id, R=rotation, t=translation, mask_visib=mask)
+        sample = Sample(image=np.zeros((128, 160, 3), np.uint8), K=K, instances=[instance])
+        return make_grid_targets(sample, [model], canonical_symmetric=canonical)
+
+    R2, t2 = equivalent(R, t)
+    plain = [targets(R, t, False), targets(R2, t2, False)]
+    canonical = [targets(R, t, True), targets(R2, t2, True)]
+    fg = plain[0].cls > 0
+    assert np.abs(plain[0].kp2d[fg] - plain[1].kp2d[fg]).max() > 0.05
+    np.testing.assert_allclose(canonical[0].kp2d[fg], canonical[1].kp2d[fg], atol=1e-5)

@@ -23,25 +23,49 @@ import numpy as np
 from e2e_segpose.data.bop_files import MM_PER_M, atomic_write_bytes, read_json, write_json_atomic
 from e2e_segpose.data.units import check_diameter_mm, check_mesh_extent
 from e2e_segpose.objects import DEFAULT_NUM_POINTS, ObjectModel
-from e2e_segpose.symmetry import SymmetryAxis
+from e2e_segpose.symmetry import Symmetry, SymmetryAxis
 
 __all__ = ["copy_models", "model_diameters", "read_models", "write_models"]
 
 
-def _continuous_axis(path: Path, obj_id: int, entries: list) -> SymmetryAxis | None:
-    """The first ``symmetries_continuous`` entry as a :class:`SymmetryAxis` (offset mm -> m), or ``None``."""
-    if not entries:
-        return None
-    entry = entries[0]
+def _continuous_axes(path: Path, obj_id: int, entries: list) -> tuple[SymmetryAxis, ...]:
+    """The ``symmetries_continuous`` entries as :class:`SymmetryAxis` objects (offset mm -> m)."""
+    axes = []
+    for entry in entries:
+        try:
+            axis = np.asarray(entry["axis"], dtype=np.float64)
+            axes.append(SymmetryAxis(direction=axis, origin=np.asarray(entry["offset"], dtype=np.float64) / MM_PER_M))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: object {obj_id}: bad 'symmetries_continuous' entry {entry!r} ({exc})") from None
+    return tuple(axes)
+
+
+def _discrete_transforms(path: Path, obj_id: int, entries: list) -> np.ndarray:
+    """The ``symmetries_discrete`` entries (16 numbers, row-major 4x4, translation mm) as ``(S, 4, 4)``, metres."""
     try:
-        axis = np.asarray(entry["axis"], dtype=np.float64)
-        return SymmetryAxis(direction=axis, origin=np.asarray(entry["offset"], dtype=np.float64) / MM_PER_M)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: object {obj_id}: bad 'symmetries_continuous' entry {entry!r} ({exc})") from None
+        transforms = np.asarray(entries, dtype=np.float64).reshape(len(entries), 4, 4)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{path}: object {obj_id}: 'symmetries_discrete' must be a list of 16-number (4x4) transforms"
+        ) from None
+    transforms[:, :3, 3] /= MM_PER_M
+    return transforms
 
 
-def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, bool, SymmetryAxis | None]:
-    """Validate one ``models_info.json`` entry: ``(obj_id, diameter_mm, has_symmetries, continuous axis)``."""
+def _symmetry(path: Path, obj_id: int, value: dict[str, Any]) -> Symmetry | None:
+    """The object's :class:`Symmetry` from its ``models_info.json`` entry (``None`` if it lists none)."""
+    axes = _continuous_axes(path, obj_id, value.get("symmetries_continuous", []))
+    discrete = _discrete_transforms(path, obj_id, value.get("symmetries_discrete", []))
+    if not axes and not len(discrete):
+        return None
+    try:
+        return Symmetry(axes=axes, discrete=discrete)
+    except ValueError as exc:
+        raise ValueError(f"{path}: object {obj_id}: {exc}") from None
+
+
+def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, Symmetry | None]:
+    """Validate one ``models_info.json`` entry: ``(obj_id, diameter_mm, symmetry)``."""
     try:
         obj_id = int(key)
     except ValueError:
@@ -52,13 +76,10 @@ def _model_info_entry(path: Path, key: str, value: Any) -> tuple[int, float, boo
     if not isinstance(diameter, (int, float)) or not np.isfinite(diameter) or diameter <= 0:
         raise ValueError(f"{path}: object {obj_id} needs a positive 'diameter' (mm), got {diameter!r}")
     check_diameter_mm(path, obj_id, float(diameter))
-    sym = []
     for name in ("symmetries_discrete", "symmetries_continuous"):
-        entries = value.get(name, [])
-        if not isinstance(entries, list):
+        if not isinstance(value.get(name, []), list):
             raise ValueError(f"{path}: object {obj_id}: {name!r} must be a list")
-        sym.extend(entries)
-    return obj_id, float(diameter), bool(sym), _continuous_axis(path, obj_id, value.get("symmetries_continuous", []))
+    return obj_id, float(diameter), _symmetry(path, obj_id, value)
 
 
 def _model_info(models_dir: Path) -> tuple[Path, dict[str, Any]]:
@@ -108,8 +129,8 @@ def read_models(
     entries = sorted((_model_info_entry(info_path, key, value) for key, value in info.items()), key=lambda e: e[0])
     stored_names = {int(key): str(value["name"]) for key, value in info.items() if isinstance(value.get("name"), str)}
     models = []
-    for obj_id, diameter_mm, has_sym, axis in entries:
-        symmetric = has_sym if symmetric_ids is None else obj_id in symmetric_ids
+    for obj_id, diameter_mm, symmetry in entries:
+        symmetric = symmetry is not None if symmetric_ids is None else obj_id in symmetric_ids
         name = (names or {}).get(obj_id) or stored_names.get(obj_id, f"obj_{obj_id:06d}")
         path = models_dir / f"obj_{obj_id:06d}.ply"
         model = ObjectModel.load(
@@ -118,7 +139,7 @@ def read_models(
             name,
             unit_scale=1.0 / MM_PER_M,
             symmetric=symmetric,
-            symmetry_axis=axis,
+            symmetry=symmetry,
             diameter=diameter_mm / MM_PER_M,
             num_points=num_points,
         )
@@ -149,8 +170,9 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
     Each mesh goes to ``obj_XXXXXX.ply`` in millimetres with its vertex colours (or UVs plus
     ``obj_XXXXXX.png`` for textured meshes); ``models_info.json`` gets the diameter,
     ``min_x/y/z`` and ``size_x/y/z`` in mm, the object's ``name`` (an extra key) and
-    ``symmetries_continuous``: the object's ``symmetry_axis`` (offset in mm), or, for a symmetric
-    object without one, ``[{"axis": [0, 0, 1], "offset": [0, 0, 0]}]``, a guess.
+    the object's :class:`~e2e_segpose.symmetry.Symmetry`: ``symmetries_continuous`` (offsets in mm) and
+    ``symmetries_discrete`` (translations in mm), or, for a symmetric object without one,
+    ``symmetries_continuous = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]``, a guess.
     """
     if not objects:
         raise ValueError("objects must not be empty")
@@ -170,12 +192,16 @@ def write_models(objects: Sequence[ObjectModel], models_dir: str | Path) -> None
         entry: dict[str, Any] = {"diameter": obj.diameter * MM_PER_M, "name": obj.name}
         entry.update({f"min_{a}": float(v) for a, v in zip("xyz", lo)})
         entry.update({f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)})
-        if obj.symmetry_axis is not None:
-            axis = obj.symmetry_axis
+        symmetry = obj.symmetry
+        if symmetry is not None and len(symmetry.discrete):
+            discrete = symmetry.discrete.copy()
+            discrete[:, :3, 3] *= MM_PER_M
+            entry["symmetries_discrete"] = [m.reshape(16).tolist() for m in discrete]
+        if symmetry is not None and symmetry.axes:
             entry["symmetries_continuous"] = [
-                {"axis": axis.direction.tolist(), "offset": (axis.origin * MM_PER_M).tolist()}
+                {"axis": a.direction.tolist(), "offset": (a.origin * MM_PER_M).tolist()} for a in symmetry.axes
             ]
-        elif obj.symmetric:
+        elif obj.symmetric and symmetry is None:
             entry["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
         info[str(obj.obj_id)] = entry
     write_json_atomic(models_dir / "models_info.json", info)

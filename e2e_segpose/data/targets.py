@@ -125,8 +125,8 @@ def _project_keypoints(
 ) -> np.ndarray:
     """Project the keypoints of ``models[i]`` with the pose of ``sample.instances[index[i]]``: ``(I, N, 2)`` pixels.
 
-    With ``canonical_symmetric``, an object with a ``symmetry_axis`` is posed canonically
-    (:func:`e2e_segpose.symmetry.canonical_pose`) first.
+    With ``canonical_symmetric``, an object with a ``symmetry`` is posed canonically
+    (:func:`e2e_segpose.symmetry.canonical_symmetric_pose`) first.
 
     Raises:
         ValueError: a keypoint lies at or behind the camera plane (depth <= 0).
@@ -135,7 +135,7 @@ def _project_keypoints(
     R = np.stack([np.asarray(inst.R, dtype=np.float64).reshape(3, 3) for inst in insts])  # (I, 3, 3)
     t = np.stack([np.asarray(inst.t, dtype=np.float64).reshape(3) for inst in insts])  # (I, 3)
     if canonical_symmetric:
-        R, t = canonical_poses(R, t, [model.symmetry_axis for model in models])
+        R, t = canonical_poses(R, t, [model.symmetry for model in models])
     keypoints = np.stack([model.keypoints for model in models])  # (I, N, 3)
     cam = transform_points(R, t, keypoints)
     behind = (cam[..., 2] <= 0).any(axis=1)
@@ -177,8 +177,8 @@ def make_grid_targets(
         stride: grid cell size in pixels.
         min_coverage: in ``(0, 1]``; cells whose visible known-object coverage is below it are
             background.
-        canonical_symmetric: project the keypoints of objects with a ``symmetry_axis`` from their
-            canonical pose (:func:`e2e_segpose.symmetry.canonical_pose`), so that they follow from
+        canonical_symmetric: project the keypoints of objects with a ``symmetry`` from their
+            canonical pose (:func:`e2e_segpose.symmetry.canonical_symmetric_pose`), so that they follow from
             the image; off, the annotated pose (the paper).
 
     Returns:

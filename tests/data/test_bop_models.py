@@ -115,3 +115,23 @@ def test_bad_models_name_the_file(lmo):
         read_models(root / "models")
     with pytest.raises(FileNotFoundError, match="nowhere"):
         read_models(root / "nowhere")
+
+
+def test_every_listed_symmetry_is_read_and_written(lmo, tmp_path):
+    """Discrete transforms (translation mm -> m) and every continuous axis: two make a full symmetry."""
+    root, _ = lmo
+    info_path = root / "models" / "models_info.json"
+    info = json.loads(info_path.read_text())
+    shifted = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 20, 0, 0, 0, 1]  # 180 degrees about x, then 20 mm along z
+    info["10"]["symmetries_discrete"].append(shifted)
+    info["11"]["symmetries_continuous"].append({"axis": [1, 0, 0], "offset": [0, 0, 0]})
+    info_path.write_text(json.dumps(info))
+    models = {m.obj_id: m for m in read_models(root / "models")}
+    eggbox, sphere = models[10].symmetry, models[11].symmetry
+    assert eggbox.discrete.shape == (2, 4, 4) and not eggbox.full and not eggbox.axes
+    np.testing.assert_allclose(eggbox.discrete[1, :3, 3], [0.0, 0.0, 0.02])
+    assert sphere.full and len(sphere.axes) == 2 and models[11].symmetry_axis is sphere.axes[0]
+    write_models(list(models.values()), tmp_path / "copy")
+    again = {m.obj_id: m for m in read_models(tmp_path / "copy")}
+    np.testing.assert_allclose(again[10].symmetry.discrete, eggbox.discrete)
+    assert again[11].symmetry.full and models[1].symmetry is None
