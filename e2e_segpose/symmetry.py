@@ -76,6 +76,15 @@ class SymmetryAxis:
         return e / np.linalg.norm(e)
 
 
+def _poses(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R (I, 3, 3)`` and ``t (I, 3)`` as float64, or ``ValueError`` giving their shapes."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
+        raise ValueError(f"R must be (I, 3, 3) and t (I, 3), got {R.shape} and {t.shape}")
+    return R, t
+
+
 def canonical_pose(R: np.ndarray, t: np.ndarray, axis: SymmetryAxis) -> tuple[np.ndarray, np.ndarray]:
     """The pose equivalent to ``(R, t)`` under ``axis`` whose object frame sees the camera in the
     half-plane spanned by the axis and ``axis.reference``.
@@ -93,10 +102,7 @@ def canonical_pose(R: np.ndarray, t: np.ndarray, axis: SymmetryAxis) -> tuple[np
     Returns:
         ``R' (I, 3, 3)`` and ``t' (I, 3)``.
     """
-    R = np.asarray(R, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
-        raise ValueError(f"R must be (I, 3, 3) and t (I, 3), got {R.shape} and {t.shape}")
+    R, t = _poses(R, t)
     a, o, e = axis.direction, axis.origin, axis.reference
     offset = -np.einsum("ikj,ik->ij", R, t) - o  # camera centre in the object frame minus o, (I, 3)
     off_axis = offset - (offset @ a)[:, None] * a
@@ -174,10 +180,7 @@ def canonical_symmetric_pose(R: np.ndarray, t: np.ndarray, symmetry: Symmetry) -
     Returns:
         ``R' (I, 3, 3)`` and ``t' (I, 3)``.
     """
-    R = np.asarray(R, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
-        raise ValueError(f"R must be (I, 3, 3) and t (I, 3), got {R.shape} and {t.shape}")
+    R, t = _poses(R, t)
     if symmetry.full:
         c = symmetry.centre
         return np.broadcast_to(np.eye(3), R.shape).copy(), R @ c + t - c

@@ -107,29 +107,35 @@ def test_canonical_pose_checks_shapes(axis):
         canonical_pose(np.eye(3), np.zeros(3), axis)
 
 
+TARGET_R = Rotation.from_euler("xz", [100, 30], degrees=True).as_matrix()
+TARGET_T = np.array([0.01, -0.02, 0.6])
+
+
+def _target_pairs(model, R2: np.ndarray, t2: np.ndarray):
+    """Grid targets of one instance of ``model`` posed ``(TARGET_R, TARGET_T)`` and ``(R2, t2)`` in one
+    128 x 160 image: ``(plain, canonical)``, each a pair, and the foreground cells."""
+    K = np.array([[300.0, 0, 80], [0, 300, 64], [0, 0, 1]])
+    centre = project(TARGET_T[None], K)[0]
+    mask = np.zeros((128, 160), bool)
+    mask[int(centre[1]) - 20 : int(centre[1]) + 20, int(centre[0]) - 12 : int(centre[0]) + 12] = True
+
+    def targets(rotation, translation, canonical):
+        instance = Instance(obj_id=model.obj_id, R=rotation, t=translation, mask_visib=mask)
+        sample = Sample(image=np.zeros((128, 160, 3), np.uint8), K=K, instances=[instance])
+        return make_grid_targets(sample, [model], canonical_symmetric=canonical)
+
+    plain = [targets(TARGET_R, TARGET_T, False), targets(R2, t2, False)]
+    canonical = [targets(TARGET_R, TARGET_T, True), targets(R2, t2, True)]
+    return plain, canonical, plain[0].cls > 0
+
+
 def test_grid_targets_of_a_symmetric_object_follow_the_image():
     """Two annotations of one image of the can (poses a symmetry apart) give one set of targets
     with ``canonical_symmetric``, two different ones without."""
     can = embedded_objects(num_points=200)[0]
     assert can.symmetric and can.symmetry_axis is not None
-    R = Rotation.from_euler("xz", [100, 30], degrees=True).as_matrix()
-    t = np.array([0.01, -0.02, 0.6])
-    K = np.array([[300.0, 0, 80], [0, 300, 64], [0, 0, 1]])
-    centre = project(t[None], K)[0]
-    mask = np.zeros((128, 160), bool)
-    mask[int(centre[1]) - 20 : int(centre[1]) + 20, int(centre[0]) - 12 : int(centre[0]) + 12] = True
-    image = np.zeros((128, 160, 3), np.uint8)
-    R2, t2 = _symmetric_equivalent(R[None], t[None], can.symmetry_axis, 1.1)
-
-    def targets(rotation, translation, canonical):
-        sample = Sample(
-            image=image, K=K, instances=[Instance(obj_id=can.obj_id, R=rotation, t=translation, mask_visib=mask)]
-        )
-        return make_grid_targets(sample, [can], canonical_symmetric=canonical)
-
-    plain = [targets(R, t, False), targets(R2[0], t2[0], False)]
-    canonical = [targets(R, t, True), targets(R2[0], t2[0], True)]
-    fg = plain[0].cls > 0
+    R2, t2 = _symmetric_equivalent(TARGET_R[None], TARGET_T[None], can.symmetry_axis, 1.1)
+    plain, canonical, fg = _target_pairs(can, R2[0], t2[0])
     assert fg.sum() > 4
     assert np.abs(plain[0].kp2d[fg] - plain[1].kp2d[fg]).max() > 0.05  # regression units
     np.testing.assert_allclose(canonical[0].kp2d[fg], canonical[1].kp2d[fg], atol=1e-5)
@@ -228,21 +234,6 @@ def test_grid_targets_of_discrete_and_fully_symmetric_objects_follow_the_image(s
     carton = embedded_objects(num_points=200)[2]
     centred = Symmetry(axes=tuple(replace(a, origin=np.zeros(3)) for a in symmetry.axes), discrete=symmetry.discrete)
     model = replace(carton, symmetric=True, symmetry=centred)
-    R = Rotation.from_euler("xz", [100, 30], degrees=True).as_matrix()
-    t = np.array([0.01, -0.02, 0.6])
-    K = np.array([[300.0, 0, 80], [0, 300, 64], [0, 0, 1]])
-    centre = project(t[None], K)[0]
-    mask = np.zeros((128, 160), bool)
-    mask[int(centre[1]) - 20 : int(centre[1]) + 20, int(centre[0]) - 12 : int(centre[0]) + 12] = True
-
-    def targets(rotation, translation, canonical):
-        instance = Instance(obj_id=model.obj_id, R=rotation, t=translation, mask_visib=mask)
-        sample = Sample(image=np.zeros((128, 160, 3), np.uint8), K=K, instances=[instance])
-        return make_grid_targets(sample, [model], canonical_symmetric=canonical)
-
-    R2, t2 = equivalent(R, t)
-    plain = [targets(R, t, False), targets(R2, t2, False)]
-    canonical = [targets(R, t, True), targets(R2, t2, True)]
-    fg = plain[0].cls > 0
+    plain, canonical, fg = _target_pairs(model, *equivalent(TARGET_R, TARGET_T))
     assert np.abs(plain[0].kp2d[fg] - plain[1].kp2d[fg]).max() > 0.05
     np.testing.assert_allclose(canonical[0].kp2d[fg], canonical[1].kp2d[fg], atol=1e-5)
