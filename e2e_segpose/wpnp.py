@@ -13,19 +13,15 @@ object away from the camera. ``tools/wpnp_choice.py`` measures the settings on a
 (``docs/pnp.md``, "The wpnp strategy").
 
 Weights are normalised per instance to mean 1 over its candidates (:func:`normalise_weights`):
-the optimum does not depend on a common scale of the weights, and the normalisation keeps the
-problem's conditioning (and the end-to-end gradients) independent of how confident the network
-is overall, so confidences can neither collapse nor explode through the pose loss.
+the optimum of least squares does not depend on a common scale of the weights, the robust
+threshold is then in pixels at the mean weight, and the normalisation keeps the problem's
+conditioning (and the end-to-end gradients) independent of how confident the network is
+overall, so confidences can neither collapse nor explode through the pose loss.
 
-Under least squares, all candidates of one keypoint share its 3D point, so they are merged
-before the solve (:func:`merged_candidates`): for candidates ``x_c`` with weights ``w_c``,
-``sum_c w_c^2 ||u - x_c||^2 = W ||u - xbar||^2 + sum_c w_c^2 ||x_c - xbar||^2`` with
-``W = sum_c w_c^2`` and ``xbar = sum_c w_c^2 x_c / W``. The second term does not depend on the
-pose, so the weighted PnP over the ``N`` merged points (weights ``sqrt(W)``) has the same optimum
-and the same pose derivatives as the one over all ``C N`` candidates, and autograd carries the
-gradients back through the merge to every candidate; it is ``C`` times smaller. A robust
-kernel weighs each candidate by its own residual, so there the candidates are solved unmerged
-(:func:`padded_candidates`).
+All candidates of one keypoint share its 3D point, so they go to the layer as that point's
+candidate pixels (:func:`stacked_candidates`, ``x2d (I, N, C, 2)``): the layer sums over them
+onto the point once per evaluation, exactly, for least squares and for the robust kernels
+(``docs/pnp.md``, "Candidates"), and autograd carries the gradients back to every candidate.
 
 This module sits above :mod:`e2e_segpose.fusion` (whose instances and RANSAC poses it takes)
 and below the strategy dispatch, :mod:`e2e_segpose.estimate`.
@@ -43,14 +39,14 @@ from torch.nn.utils.rnn import pad_sequence
 from e2e_segpose.fusion.types import FusionConfig, InstanceCells, PoseEstimate
 from e2e_segpose.layers import PnPResult, RobustKernel, weighted_pnp
 
-__all__ = ["padded_candidates", "normalise_weights", "merged_candidates", "refine_poses", "refine_estimates"]
+__all__ = ["stacked_candidates", "normalise_weights", "refine_poses", "refine_estimates"]
 
 
 def _most_confident(instance: InstanceCells, top: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Per keypoint, the ``top`` most confident of the instance's candidates (all when it has fewer cells).
 
-    Returns ``keypoints (k, N, 2)`` and ``confidences (k, N)``, ``k = min(top, C)``, rank-major
-    (differentiable: a gather of the instance's tensors).
+    Returns ``keypoints (k, N, 2)`` and ``confidences (k, N)``, ``k = min(top, C)`` (``C`` when
+    ``top`` is 0), differentiable: a gather of the instance's tensors.
     """
     if top <= 0 or instance.num_cells <= top:
         return instance.keypoints, instance.confidences
@@ -59,71 +55,40 @@ def _most_confident(instance: InstanceCells, top: int) -> tuple[torch.Tensor, to
     return keypoints, instance.confidences.gather(0, order)
 
 
-def padded_candidates(
+def stacked_candidates(
     instances: Sequence[InstanceCells], keypoints_3d: Sequence[torch.Tensor], top: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The cell x keypoint candidates of each instance, zero-padded into one batch.
+    """The candidates of each instance's keypoints, zero-padded into one batch.
 
     Args:
-        instances: ``I`` instances with ``C_i`` cells and N keypoints each.
+        instances: ``I`` instances with ``C_i`` cells and the same N keypoints each.
         keypoints_3d: per instance, ``(N, 3)`` object keypoints (metres).
         top: per keypoint, only the ``top`` most confident candidates (0: every cell's).
 
     Returns:
-        ``x3d (I, M, 3)``, ``x2d (I, M, 2)`` pixels and ``weight (I, M)`` confidences, with
-        ``M = max k_i N`` (``k_i`` = ``C_i``, or at most ``top``), on the instances' device and
-        in their dtype; padding has weight 0 (ignored by the weighted PnP).
+        ``x3d (I, N, 3)``, ``x2d (I, N, C, 2)`` pixels and ``confidence (I, N, C)``, with
+        ``C = max k_i`` (``k_i`` = ``C_i``, or at most ``top``), on the instances' device and in
+        their dtype; padding has confidence 0 (ignored by the weighted PnP).
+
+    Raises:
+        ValueError: no instance.
     """
     if not instances:
         raise ValueError("instances must not be empty")
     like = instances[0].keypoints
     chosen = [_most_confident(inst, top) for inst in instances]
-    cells = torch.tensor([keypoints.shape[0] for keypoints, _ in chosen])
+    x2d = pad_sequence([keypoints for keypoints, _ in chosen], batch_first=True).transpose(1, 2)
+    confidence = pad_sequence([confidences for _, confidences in chosen], batch_first=True).transpose(1, 2)
     kp3d = torch.stack([kp.to("cpu", like.dtype) for kp in keypoints_3d])  # on the host: one copy to the device
-    real = torch.arange(int(cells.max()))[None] < cells[:, None]  # (I, max C_i): a cell, not padding
-    x3d = torch.where(real[..., None, None], kp3d[:, None], 0.0).view(len(instances), -1, 3)
-    x2d = pad_sequence([keypoints.reshape(-1, 2) for keypoints, _ in chosen], batch_first=True)
-    weight = pad_sequence([confidences.reshape(-1) for _, confidences in chosen], batch_first=True)
-    return x3d.to(like.device), x2d, weight
+    return kp3d.to(like.device), x2d, confidence
 
 
 def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """``weight (I, M)`` divided by its mean over each row's non-zero entries (mean 1 per instance)."""
-    used = weight > 0
-    mean = (weight * used).sum(-1, keepdim=True) / used.sum(-1, keepdim=True).clamp_min(1)
-    return weight / mean.clamp_min(eps)
-
-
-def merged_candidates(
-    instances: Sequence[InstanceCells],
-    keypoints_3d: Sequence[torch.Tensor],
-    dtype: torch.dtype = torch.float64,
-    min_confidence: float = 0.0,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per instance and keypoint, the weighted mean of its candidates and their merged weight.
-
-    The weights are the confidences normalised per instance (:func:`normalise_weights`); see
-    the module docstring for why the merge changes neither the optimum nor its gradients.
-
-    Args:
-        instances: ``I`` instances with ``C_i`` cells and the same ``N`` keypoints each.
-        keypoints_3d: per instance, ``(N, 3)`` object keypoints (metres).
-        dtype: dtype of the returned tensors.
-        min_confidence: candidates below this confidence are left out (weight 0).
-
-    Returns:
-        ``x3d (I, N, 3)``, ``x2d (I, N, 2)`` (the means ``xbar``, pixels) and ``weight (I, N)``
-        (``sqrt(W)``; 0 where every candidate of the keypoint has confidence 0), differentiable
-        with respect to the instances' keypoints and confidences.
-    """
-    x3d, x2d, weight = (v.to(dtype) for v in padded_candidates(instances, keypoints_3d))
-    count, N = len(instances), keypoints_3d[0].shape[0]
-    w2 = normalise_weights(_floored(weight, min_confidence)).square().view(count, -1, N)  # (I, C, N)
-    total = w2.sum(1)
-    seen = total > 0
-    safe = torch.where(seen, total, torch.ones_like(total))
-    mean = (w2[..., None] * x2d.view(count, -1, N, 2)).sum(1) / safe[..., None]
-    return x3d[:, :N], mean, torch.where(seen, safe.sqrt(), torch.zeros_like(total))
+    """``weight (I, ...)`` divided by its mean over each instance's non-zero entries (mean 1 per instance)."""
+    flat = weight.flatten(1)
+    used = flat > 0
+    mean = (flat * used).sum(-1) / used.sum(-1).clamp_min(1)
+    return weight / mean.clamp_min(eps).view((-1,) + (1,) * (weight.dim() - 1))
 
 
 def refine_poses(
@@ -140,23 +105,19 @@ def refine_poses(
     top: int = 0,
     weight_power: float = 1.0,
 ) -> PnPResult:
-    """Weighted PnP over all candidates of each instance, from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
+    """Weighted PnP over the candidates of each instance, from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
 
     ``K`` is ``(3, 3)`` or ``(I, 3, 3)`` (instances of several images may be refined together).
-    The weights are the confidences normalised per instance (:func:`normalise_weights`), 0 below
-    ``min_confidence``. Under least squares (``robust=None``) the candidates are merged per
-    keypoint (:func:`merged_candidates`), so the result's pose, ``converged`` flag and gradients
-    are those of the problem over all candidates, while its ``cost`` and ``covariance`` are those
-    of the ``N``-point merged problem; with a ``robust`` kernel every candidate is a point of
-    its own. Runs in ``dtype`` (float64 for training, where the implicit gradients need the exact
-    optimum; float32 is enough for inference, see :func:`refine_estimates`); differentiable
-    w.r.t. the instances' keypoints and confidences (implicit gradients).
+    The weights are the confidences to ``weight_power``, 0 below ``min_confidence``, normalised
+    per instance (:func:`normalise_weights`); ``top`` keeps only each keypoint's most confident
+    candidates (:func:`stacked_candidates`); the cost is least squares (``robust=None``) or a
+    robust kernel of each candidate's weighted error. Runs in ``dtype`` (float64 for training,
+    where the implicit gradients need the exact optimum; float32 is enough for inference, see
+    :func:`refine_estimates`); differentiable w.r.t. the instances' keypoints and confidences
+    (implicit gradients).
     """
-    if robust is None:
-        x3d, x2d, weight = merged_candidates(instances, keypoints_3d, dtype, min_confidence)
-    else:
-        x3d, x2d, confidence = (v.to(dtype) for v in padded_candidates(instances, keypoints_3d, top))
-        weight = normalise_weights(_floored(confidence, min_confidence) ** weight_power)
+    x3d, x2d, confidence = (v.to(dtype) for v in stacked_candidates(instances, keypoints_3d, top))
+    weight = normalise_weights(_floored(confidence, min_confidence) ** weight_power)
     device = x3d.device
     K, R0, t0 = (v.to(device, dtype) for v in (K, R0, t0))
     return weighted_pnp(x3d, x2d, weight, K, R0, t0, max_iters=max_iters, robust=robust)

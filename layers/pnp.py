@@ -89,16 +89,23 @@ _Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, Optional
 
 
 def _check_inputs(x3d: object, x2d: object, weight: object, K: object, R0: object, t0: object) -> _Inputs:
-    """Validate shapes/dtypes; returns ``x3d, x2d, weight (B, M, 2), K (B, 3, 3), R0, t0``."""
+    """Validate shapes/dtypes; returns ``x3d, x2d, weight (B, M[, C], 2), K (B, 3, 3), R0, t0``."""
     x3d = _check_tensor("x3d", x3d, (None, None, 3), None)
     B, M = x3d.shape[:2]
     if M == 0:
         raise ValueError(f"x3d must hold at least one correspondence per problem, got shape {tuple(x3d.shape)}")
-    x2d = _check_tensor("x2d", x2d, (B, M, 2), x3d)
-    if isinstance(weight, torch.Tensor) and weight.dim() == 2:
-        weight = _check_tensor("weight", weight, (B, M), x3d)[..., None].expand(B, M, 2)
+    if isinstance(x2d, torch.Tensor) and x2d.dim() == 4:  # C candidate pixels per point
+        x2d = _check_tensor("x2d", x2d, (B, M, None, 2), x3d)
+        if x2d.shape[2] == 0:
+            raise ValueError(f"x2d must hold at least one candidate per point, got shape {tuple(x2d.shape)}")
+        per_point: tuple[int, ...] = (B, M, x2d.shape[2])
     else:
-        weight = _check_tensor("weight", weight, (B, M, 2), x3d)
+        x2d = _check_tensor("x2d", x2d, (B, M, 2), x3d)
+        per_point = (B, M)
+    if isinstance(weight, torch.Tensor) and weight.dim() == len(per_point):
+        weight = _check_tensor("weight", weight, per_point, x3d)[..., None].expand(*per_point, 2)
+    else:
+        weight = _check_tensor("weight", weight, (*per_point, 2), x3d)
     if isinstance(K, torch.Tensor) and K.dim() == 2:
         K = _check_tensor("K", K, (3, 3), x3d).expand(B, 3, 3)
     else:
@@ -120,20 +127,44 @@ def _identity_pose(B: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     return eye, torch.tensor([0.0, 0.0, 1.0], dtype=like.dtype, device=like.device).expand(B, 3)
 
 
-def _dummy_problem(B: int, M: int, like: torch.Tensor) -> PnPProblem:
-    """A well-posed, noise-free problem solved by :func:`_identity_pose`, stand-in for degenerate ones."""
+def _dummy_problem(shape: torch.Size, like: torch.Tensor) -> PnPProblem:
+    """A well-posed, noise-free problem solved by :func:`_identity_pose`, stand-in for degenerate ones.
+
+    ``shape`` is that of ``x2d``, ``(B, M, 2)`` or ``(B, M, C, 2)`` (every candidate at the projection).
+    """
+    B, M = shape[:2]
     a = torch.arange(M, dtype=like.dtype, device=like.device) * (2 * math.pi / max(M, 1))
     X = 0.1 * torch.stack([a.cos(), a.sin(), (2 * a).cos()], -1)
     x = X[:, :2] / (X[:, 2:] + 1)
+    x = x.view((M,) + (1,) * (len(shape) - 3) + (2,)).expand(shape)
     eye = torch.eye(3, dtype=like.dtype, device=like.device).expand(B, 3, 3)
-    return PnPProblem(X.expand(B, M, 3), x.expand(B, M, 2), torch.ones_like(x).expand(B, M, 2), eye)
+    return PnPProblem(X.expand(B, M, 3), x, torch.ones_like(x), eye)
 
 
 def _replace_degenerate(problem: PnPProblem, valid: torch.Tensor) -> PnPProblem:
     """``problem`` with the problems that are not ``valid`` ``(B,)`` replaced by the dummy problem."""
     if bool(valid.all()):
         return problem
-    return problem.where(valid, _dummy_problem(*problem.x3d.shape[:2], problem.x3d))
+    return problem.where(valid, _dummy_problem(problem.x2d.shape, problem.x3d))
+
+
+def _per_point(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``mask`` ``(B, M)`` viewed to broadcast against ``like`` ``(B, M, 2)`` or ``(B, M, C, 2)``."""
+    return mask.view(mask.shape + (1,) * (like.dim() - 2))
+
+
+def _merged(problem: PnPProblem) -> PnPProblem:
+    """Each point's candidates merged into their weighted mean, per image coordinate (weights ``sqrt(sum w^2)``).
+
+    Least squares over the merged points has the optimum of least squares over the candidates
+    (:mod:`.reprojection`): the starting pose of a problem with candidates comes from it.
+    """
+    if problem.x2d.dim() == 3:
+        return problem
+    w2 = problem.weight.square()
+    total = w2.sum(2)
+    mean = (w2 * problem.x2d).sum(2) / torch.where(total > 0, total, 1.0)
+    return PnPProblem(problem.x3d, mean, total.sqrt(), problem.K)
 
 
 def _finite(*tensors: torch.Tensor) -> torch.Tensor:
@@ -167,8 +198,8 @@ def _well_spread(x3d: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
 
 
 def _usable_points(weight: torch.Tensor) -> torch.Tensor:
-    """``(B, M)`` bool: weight above ``WEIGHT_EPS`` of the problem's largest."""
-    w = weight.abs().amax(-1)
+    """``(B, M)`` bool: weight (of a coordinate, of a candidate) above ``WEIGHT_EPS`` of the problem's largest."""
+    w = weight.abs().flatten(2).amax(-1)
     return (w > WEIGHT_EPS * w.amax(-1, keepdim=True)) & (w > 0)
 
 
@@ -188,9 +219,9 @@ def _drop_points(problem: PnPProblem, keep: torch.Tensor) -> PnPProblem:
         return problem
     k = keep.to(problem.x3d.dtype)
     centre = (k[..., None] * problem.x3d).sum(1) / k.sum(1).clamp_min(1)[:, None]
-    kk = keep[..., None]
+    kk = _per_point(keep, problem.x2d)
     return PnPProblem(
-        torch.where(kk, problem.x3d, centre[:, None].detach()),
+        torch.where(keep[..., None], problem.x3d, centre[:, None].detach()),
         torch.where(kk, problem.x2d, torch.zeros_like(problem.x2d)),
         torch.where(kk, problem.weight, torch.zeros_like(problem.weight)),
         problem.K,
@@ -202,6 +233,7 @@ def _epnp_start(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Weighted EPnP on the valid problems (gathered when some are not), ``R_other, t_other`` for the others."""
     rows = valid.nonzero().squeeze(1)
+    problem = _merged(problem)
     if rows.numel() == len(valid):
         return weighted_epnp(*_drop_points(problem, usable))
     if rows.numel() == 0:
@@ -214,8 +246,9 @@ def _epnp_start(
 def _robust_threshold(problem: PnPProblem, robust: RobustKernel) -> torch.Tensor:
     """The kernel's ``delta`` ``(B,)`` for each problem: fixed, or :func:`.robust.adaptive_threshold`."""
     if robust.adaptive:
-        return adaptive_threshold(problem.x2d, problem.weight, robust.threshold)
-    return torch.full_like(problem.weight[:, 0, 0], robust.threshold)
+        B = problem.x2d.shape[0]
+        return adaptive_threshold(problem.x2d.reshape(B, -1, 2), problem.weight.reshape(B, -1, 2), robust.threshold)
+    return problem.weight.new_full(problem.weight.shape[:1], robust.threshold)
 
 
 def _prepare(
@@ -232,7 +265,7 @@ def _prepare(
         if R0 is not None:
             finite_start = _finite(R0, t0)
             finite = finite & finite_start
-        usable = _usable_points(torch.where(finite[:, None, None], raw.weight, 0.0))
+        usable = _usable_points(torch.where(finite.view((-1,) + (1,) * (raw.weight.dim() - 1)), raw.weight, 0.0))
         valid = finite & _pinhole(raw.K) & (usable.sum(-1) >= MIN_POINTS) & _well_spread(raw.x3d, usable)
     problem = _replace_degenerate(raw, valid)
     with torch.no_grad():
@@ -241,7 +274,7 @@ def _prepare(
         else:
             R_init, t_init = _epnp_start(problem.detach(), usable, valid, R_dummy, t_dummy)
             valid = valid & _finite(R_init, t_init)
-        front = _in_front(problem.detach(), R_init, t_init) & (problem.weight != 0).any(-1)
+        front = _in_front(problem.detach(), R_init, t_init) & (problem.weight != 0).flatten(2).any(-1)
         valid = valid & ((front & usable).sum(-1) >= MIN_POINTS)
         R_init = torch.where(valid[:, None, None], R_init, R_dummy)
         t_init = torch.where(valid[:, None], t_init, t_dummy)
@@ -258,12 +291,12 @@ def _prepare(
             t_init = torch.where(valid[:, None], t_init, t_dummy)
             threshold = _robust_threshold(problem, robust)
         threshold = torch.where(valid, threshold, 1.0)
-        problem = problem._replace(weight=problem.weight / threshold[:, None, None])
+        problem = problem._replace(weight=problem.weight / threshold.view((-1,) + (1,) * (problem.weight.dim() - 1)))
     fallback = pose_matrix(R_dummy, t_dummy)
     if R0 is not None:
         fallback = torch.where(finite_start[:, None, None], pose_matrix(R0, t0).detach(), fallback)
     weight = problem.weight.detach()
-    residual_count = (_usable_points(weight)[..., None] & (weight != 0)).sum((1, 2))
+    residual_count = (_per_point(_usable_points(weight), weight) & (weight != 0)).flatten(1).sum(-1)
     return _Prepared(problem, valid, R_init, t_init, fallback, residual_count, threshold)
 
 
@@ -405,6 +438,10 @@ def weighted_pnp(
     """
     _check_options(backend, backward, max_iters, tol, robust)
     x3d, x2d, weight, K, R0, t0 = _check_inputs(x3d, x2d, weight, K, R0, t0)
+    if x2d.dim() == 4 and backend != "native":
+        raise ValueError(
+            f"candidate pixels (x2d of shape (B, M, C, 2)) are solved by the 'native' backend only, got {backend!r}"
+        )
     tol = default_tol(x3d.dtype) if tol is None else float(tol)
     prep = _prepare(PnPProblem(x3d, x2d, weight, K), R0, t0, robust)
     kernel = "l2" if robust is None else robust.kind

@@ -30,6 +30,17 @@ and the Gauss-Newton matrix is ``A = sum_m rho'(s_m) sum_c w_mc^2 J_mc J_mc^T`` 
 reweighted least squares; positive semi-definite, as ``rho' > 0``). ``rho'' <= 0``, so ``H``
 may be indefinite away from the optimum: Levenberg-Marquardt then takes ``A``.
 
+*Candidates.* A problem may observe each 3D point ``X_m`` at ``C`` candidate pixels ``x_mk``
+with weights ``w_mk`` (``x2d (B, M, C, 2)``; the ``C`` cells that vote for one keypoint). Their
+Jacobians are the point's, ``J_m``, so every sum over the candidates collapses onto the point:
+with ``W_m = sum_k rho'_mk w_mk^2`` and ``E_m = sum_k rho'_mk w_mk^2 (u_m - x_mk)`` (per image
+coordinate), ``g``, ``A`` and the residual part of ``H`` are those of one point of weight
+``sqrt(W_m)`` and weighted residual ``E_m / sqrt(W_m)``, and the kernel's curvature adds
+``J_m^T S_m J_m`` with the 2 x 2 ``S_m = sum_k 2 rho''_mk (w_mk^2 r_mk)(w_mk^2 r_mk)^T``. The
+model therefore costs one pass over the points plus a few element-wise operations over the
+candidates (:func:`_reweighted`), exactly; a plain problem is the case ``C = 1``, and least
+squares over plain problems needs none of it.
+
 Layout: the solvers take a batch *planar* (:class:`PlanarProblem`, coordinates first,
 ``(B, k, M)``; :func:`planar` converts once per solve), so every per-point operation runs over
 contiguous rows of ``M`` values and every sum over the points is a batched matrix product;
@@ -43,7 +54,7 @@ from typing import NamedTuple
 
 import torch
 
-from .robust import unit_kernel
+from .robust import KernelTerms, unit_kernel
 from .types import PnPProblem, QuadraticModel
 
 __all__ = [
@@ -63,10 +74,10 @@ class PlanarProblem(NamedTuple):
 
     Attributes:
         points: homogeneous object points ``[X; 1]`` ``(B, 4, M)``.
-        pixels: ``(B, 2, M)``.
-        weight: per-coordinate weights ``(B, 2, M)``.
+        pixels: ``(B, 2, M)``, or ``(B, 2, M, C)`` for ``C`` candidates per point.
+        weight: per-coordinate weights, the shape of ``pixels``.
         K: intrinsics ``(B, 3, 3)``.
-        weighted: ``(B, M)`` bool, a non-zero weight in either coordinate.
+        weighted: ``(B, M)`` bool, a non-zero weight in either coordinate (of any candidate).
     """
 
     points: torch.Tensor
@@ -77,11 +88,15 @@ class PlanarProblem(NamedTuple):
 
 
 def planar(problem: PnPProblem) -> PlanarProblem:
-    """``problem`` (``x3d (B, M, 3)``, ``x2d (B, M, 2)``, ``weight (B, M, 2)``, ``K``) as a :class:`PlanarProblem`."""
+    """``problem`` (``x3d (B, M, 3)``, ``x2d`` and ``weight`` ``(B, M[, C], 2)``, ``K``), planar."""
     x3d, x2d, weight, K = problem
     points = torch.cat([x3d, torch.ones_like(x3d[..., :1])], -1).transpose(1, 2).contiguous()
-    weight = weight.transpose(1, 2).contiguous()
-    return PlanarProblem(points, x2d.transpose(1, 2).contiguous(), weight, K, (weight != 0).any(1))
+    order = (0, 2, 1) if x2d.dim() == 3 else (0, 3, 1, 2)
+    weight = weight.permute(order).contiguous()
+    weighted = (weight != 0).any(1)
+    if weighted.dim() == 3:
+        weighted = weighted.any(-1)
+    return PlanarProblem(points, x2d.permute(order).contiguous(), weight, K, weighted)
 
 
 def pose_matrix(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -139,13 +154,21 @@ def weighted_cost(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l2"
 
     Args:
         problem: ``B`` problems.
-        pose: ``[R | t]`` ``(B, 3, 4)``, or ``(B, C, 3, 4)`` for ``C`` candidate poses per problem.
+        pose: ``[R | t]`` ``(B, 3, 4)``, or ``(B, C, 3, 4)`` for ``C`` candidate poses per problem
+            (problems without candidate pixels only).
         kernel: a name in :data:`.robust.KERNELS`; a robust kernel sums ``rho_1`` of each point's
-            squared weighted residual (see the module docstring).
+            (each candidate's) squared weighted residual (see the module docstring).
 
     Returns:
         Costs ``(B,)`` or ``(B, C)``.
     """
+    if problem.pixels.dim() == 4:
+        lifted = torch.bmm(torch.cat([pose, torch.bmm(problem.K, pose)], 1), problem.points)
+        depth = lifted[:, 5:]
+        front = depth > 0
+        u = lifted[:, 3:5] / torch.where(front, depth, 1.0)
+        cost = _point_costs(problem, u, kernel).sum((-1, -2))
+        return torch.where((problem.weighted > front[:, 0]).any(-1), float("inf"), cost)
     B, M = pose.shape[0], problem.points.shape[-1]
     candidates = pose.dim() == 4
     KRt = (problem.K[:, None] if candidates else problem.K) @ pose
@@ -179,9 +202,10 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l
     ``Y = sum F db^T = [(sum F p^T) [k_z]_x, (sum F) k_z^T]``, the sums over the points read from
     one ``(B, 9, M) @ (B, M, 3)`` product. Points not in front of the camera (``b <= 0``) are
     evaluated at ``b = 1`` (finite values, so no NaN reaches a gradient) and make the cost
-    ``+inf`` when they are weighted. A robust ``kernel`` (a name in :data:`.robust.KERNELS`)
-    scales each point's ``e`` and ``w J`` by ``rho'`` and ``sqrt(rho')`` and adds
-    ``2 sum rho'' g_m g_m^T`` to ``H`` (the module docstring).
+    ``+inf`` when they are weighted. A robust ``kernel`` (a name in :data:`.robust.KERNELS`) or
+    candidate pixels go through :func:`_reweighted` first: the same pass then runs on the
+    equivalent weights and weighted residuals, and the kernel's curvature is added to ``H``
+    (the module docstring).
     """
     B, M = pose.shape[0], problem.points.shape[-1]
     K = problem.K
@@ -190,11 +214,16 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l
     front = depth > 0
     inv_depth = torch.where(front, depth, 1.0).reciprocal()  # (B, 1, M)
     u = lifted[:, 3:5] * inv_depth
-    residual = problem.weight * (u - problem.pixels)  # (B, 2, M): w r
+    if kernel == "l2" and problem.pixels.dim() == 3:
+        weight = problem.weight
+        residual = weight * (u - problem.pixels)  # (B, 2, M): w r
+        cost, curvature = residual.square().sum((1, 2)), None
+    else:
+        weight, residual, curvature, cost = _reweighted(problem, u, kernel)
     # a_c = (w_c / b) (k_c - u_c k_z): (B, 3 components, 2 image coordinates, M)
     camera = K.transpose(1, 2)[..., None]  # (B, 3, 3, 1): [:, j, c] = K[c, j]
     normal = torch.addcmul(camera[:, :, :2], camera[:, :, 2:], u[:, None], value=-1)
-    a = (problem.weight * inv_depth)[:, None] * normal
+    a = (weight * inv_depth)[:, None] * normal
     a0, a1, a2 = a.unbind(1)
     p0, p1, p2 = lifted[:, :3, None].unbind(1)
     jacobian = torch.stack([*_cross(p0, p1, p2, a0, a1, a2), a0, a1, a2], 1)  # (B, 6, 2, M): w J
@@ -202,16 +231,7 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l
     (a_x, a_y), (r_x, r_y) = a.unbind(2), residual[:, None].unbind(2)
     e = torch.addcmul(a_x * r_x, a_y, r_y)  # (B, 3, M)
     rj = torch.cat([*_cross(p0, p1, p2, *e[:, :, None].unbind(1)), e], 1)  # (B, 6, M): sum_c w^2 r_c J_c
-    if kernel == "l2":
-        A = torch.bmm(flat, flat.transpose(1, 2))
-        cost = residual.square().sum((1, 2))
-        robust_term = None
-    else:
-        terms = unit_kernel(kernel, residual.square().sum(1))  # (B, M)
-        A = torch.bmm(flat * terms.first.repeat(1, 2)[:, None], flat.transpose(1, 2))
-        cost = terms.value.sum(-1)
-        robust_term = torch.bmm(rj * (2 * terms.second[:, None]), rj.transpose(1, 2))
-        e, rj = e * terms.first[:, None], rj * terms.first[:, None]
+    A = torch.bmm(flat, flat.transpose(1, 2))
     g = rj.sum(-1)
     F = rj * inv_depth
     moments = torch.bmm(torch.cat([e, F], 1), lifted[:, :3].transpose(1, 2))  # (B, 9, 3): sum e p^T, sum F p^T
@@ -219,9 +239,64 @@ def quadratic_model(problem: PlanarProblem, pose: torch.Tensor, kernel: str = "l
     Y = torch.cat([torch.bmm(moments[:, 3:], _skew(kz)), F.sum(-1)[..., None] * kz[:, None]], -1)
     rotation = (moments[:, :3].reshape(B, 9) @ _constants(K.dtype, K.device)[1]).view(B, 6, 6)
     H = A - Y - Y.transpose(1, 2) + rotation
-    if robust_term is not None:
-        H = H + robust_term
+    if curvature is not None:  # sum_m J_w^T S~ J_w over the points, S~ = (xx, xy, yy) (B, 3, M)
+        jx, jy = jacobian.unbind(2)
+        cross = torch.bmm(jx * curvature[:, 1:2], jy.transpose(1, 2))
+        H = H + torch.bmm(jx * curvature[:, :1], jx.transpose(1, 2)) + cross + cross.transpose(1, 2)
+        H = H + torch.bmm(jy * curvature[:, 2:], jy.transpose(1, 2))
     return QuadraticModel(torch.where((problem.weighted > front[:, 0]).any(-1), float("inf"), cost), g, A, H)
+
+
+def _point_costs(problem: PlanarProblem, u: torch.Tensor, kernel: str) -> torch.Tensor:
+    """Each point's (candidate's) cost ``rho(s)`` at the projections ``u`` ``(B, 2, M)``: ``(B, M[, C])``."""
+    return _kernel_terms(problem, u, kernel)[0].value
+
+
+def _kernel_terms(problem: PlanarProblem, u: torch.Tensor, kernel: str):
+    """The kernel at each point's (candidate's) squared weighted residual, with ``u - x`` and ``w r``."""
+    difference = (u[..., None] if problem.pixels.dim() == 4 else u) - problem.pixels  # (B, 2, M[, C])
+    weighted = problem.weight * difference
+    squared = weighted.square().sum(1)
+    if kernel == "l2":
+        one = torch.ones_like(squared)
+        return KernelTerms(squared, one, torch.zeros_like(squared)), difference, weighted
+    return unit_kernel(kernel, squared), difference, weighted
+
+
+def _reweighted(
+    problem: PlanarProblem, u: torch.Tensor, kernel: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """The per-point weights and weighted residuals that give the kernel's ``g``, ``A`` and ``H`` (module docstring).
+
+    Args:
+        problem: plain (``pixels (B, 2, M)``) or with candidates (``(B, 2, M, C)``).
+        u: the points' projections ``(B, 2, M)``.
+        kernel: a name in :data:`.robust.KERNELS`.
+
+    Returns:
+        ``sqrt(W)`` ``(B, 2, M)``; ``E / sqrt(W)`` ``(B, 2, M)`` (0 where ``W = 0``); the
+        curvature ``S_m / sqrt(W_i W_j)`` as ``(xx, xy, yy)`` ``(B, 3, M)``, ``None`` for least
+        squares; the cost ``(B,)``.
+    """
+    terms, difference, weighted = _kernel_terms(problem, u, kernel)
+    scaled = problem.weight.square() * terms.first[:, None]  # rho' w^2
+    W, E = scaled, scaled * difference
+    if problem.pixels.dim() == 4:
+        W, E = W.sum(-1), E.sum(-1)
+    positive = W > 0
+    root = torch.where(positive, torch.where(positive, W, 1.0).sqrt(), 0.0)
+    residual = E / torch.where(positive, root, 1.0)
+    cost = terms.value.flatten(1).sum(-1)
+    if kernel == "l2":
+        return root, residual, None, cost
+    gradient = problem.weight * weighted  # w^2 r per coordinate
+    gx, gy = gradient.unbind(1)
+    second = 2 * terms.second
+    S = torch.stack([second * gx * gx, second * gx * gy, second * gy * gy], 1)  # (B, 3, M[, C])
+    if problem.pixels.dim() == 4:
+        S = S.sum(-1)
+    rx, ry = torch.where(positive, root, 1.0).unbind(1)
+    return root, residual, S / torch.stack([rx * rx, rx * ry, ry * ry], 1), cost
 
 
 def retract(pose: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances, instance_from_cells
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import project_points
-from e2e_segpose.layers import weighted_pnp
-from e2e_segpose.wpnp import merged_candidates, normalise_weights, padded_candidates, refine_estimates, refine_poses
+from e2e_segpose.layers import RobustKernel, weighted_pnp
+from e2e_segpose.wpnp import normalise_weights, refine_estimates, refine_poses, stacked_candidates
 
 from synthetic_outputs import BOX, CAMERA, IMAGE_SIZE, one_object_scene, with_gradients
 
@@ -71,23 +72,31 @@ def test_refinement_keeps_the_start_where_the_weighted_pnp_does_not_converge():
     assert refine_estimates([], kp3d, K) == []
 
 
-def test_padding_and_weight_normalisation_keep_gradients():
+def test_stacking_padding_top_k_and_weight_normalisation_keep_gradients():
     output = with_gradients(one_object_scene(np.random.default_rng(4))[0].output())
     [[inst]] = detect_instances(output, IMAGE_SIZE)
     small = instance_from_cells(output, 0, inst.cells[:3], 1, IMAGE_SIZE)
-    x3d, x2d, w = padded_candidates([inst, small], [torch.from_numpy(BOX)] * 2)
+    x3d, x2d, w = stacked_candidates([inst, small], [torch.from_numpy(BOX)] * 2)
     n = len(BOX)
-    assert x2d.shape == (2, inst.num_cells * n, 2) and x3d.dtype == x2d.dtype == torch.float32
-    assert (w[1, 3 * n :] == 0).all() and (w[1, : 3 * n] > 0).all()
-    torch.testing.assert_close(x3d[1, n : 2 * n], torch.from_numpy(BOX).float())
+    assert x2d.shape == (2, n, inst.num_cells, 2) and x3d.dtype == x2d.dtype == torch.float32
+    assert (w[1, :, 3:] == 0).all() and (w[1, :, :3] > 0).all()
+    torch.testing.assert_close(x2d[1, :, :3], small.keypoints.transpose(0, 1))
+    torch.testing.assert_close(x3d[1], torch.from_numpy(BOX).float())
     (x2d.sum() + w.sum()).backward()
     assert output.kp_offsets.grad.abs().sum() > 0 and output.conf_logits.grad.abs().sum() > 0
+    _, top_x2d, top_w = stacked_candidates([inst], [torch.from_numpy(BOX)], top=2)
+    best = inst.confidences.detach().topk(2, dim=0)
+    torch.testing.assert_close(top_w[0], best.values.T)
+    torch.testing.assert_close(top_x2d[0, 3], inst.keypoints.detach()[best.indices[:, 3], 3])
     wn = normalise_weights(torch.tensor([[2.0, 4.0, 0.0], [1.0, 1.0, 1.0]]))
     torch.testing.assert_close(wn, torch.tensor([[2 / 3, 4 / 3, 0.0], [1.0, 1.0, 1.0]]))
+    stacked = normalise_weights(torch.tensor([[[2.0, 0.0], [4.0, 0.0]]]))  # (I, N, C): mean over non-zero entries
+    torch.testing.assert_close(stacked, torch.tensor([[[2 / 3, 0.0], [4 / 3, 0.0]]]))
 
 
-def test_merging_the_candidates_changes_neither_the_pose_nor_its_gradients():
-    """The N merged points give the pose and the gradients of the weighted PnP over all C N candidates."""
+@pytest.mark.parametrize("robust", [None, RobustKernel("cauchy", 2.0)], ids=["l2", "cauchy"])
+def test_stacked_candidates_give_the_pose_and_gradients_of_the_flat_problem(robust):
+    """Candidates stacked per keypoint: the pose and gradients of the weighted PnP over all C N points."""
     scene, *_ = one_object_scene(np.random.default_rng(6))
     noisy = np.zeros((scene.s_h, scene.s_w), dtype=bool)
     noisy[: scene.s_h // 2] = True
@@ -97,22 +106,24 @@ def test_merging_the_candidates_changes_neither_the_pose_nor_its_gradients():
     [[start]] = estimate_poses(scene.output(), BOX[None], CAMERA, IMAGE_SIZE, "B-10")
     kp3d, K = [torch.from_numpy(BOX)], torch.from_numpy(CAMERA)
     R0, t0 = torch.from_numpy(start.R)[None], torch.from_numpy(start.t)[None]
-    x3d, x2d, w = merged_candidates([inst], kp3d)
-    assert x3d.shape == (1, len(BOX), 3) and x2d.shape == (1, len(BOX), 2) and w.shape == (1, len(BOX))
-    merged = refine_poses([inst], kp3d, R0, t0, K)
-    x3d, x2d, w = (v.double() for v in padded_candidates([inst], kp3d))
-    full = weighted_pnp(x3d, x2d, normalise_weights(w), K.double(), R0, t0)
-    assert merged.converged.all() and full.converged.all()
-    torch.testing.assert_close(merged.R, full.R, rtol=0, atol=1e-9)
-    torch.testing.assert_close(merged.t, full.t, rtol=0, atol=1e-9)
+    stacked = refine_poses([inst], kp3d, R0, t0, K, robust=robust)
+    x2d = inst.keypoints.double().reshape(1, -1, 2)  # cell-major: candidate c of keypoint n at c N + n
+    x3d = torch.from_numpy(BOX).repeat(inst.num_cells, 1)[None]
+    weight = normalise_weights(inst.confidences.double().reshape(1, -1))
+    flat = weighted_pnp(x3d, x2d, weight, K.double(), R0, t0, robust=robust)
+    assert stacked.converged.all() and flat.converged.all()
+    # both stop where the decrease of the cost (the candidates scatter included) is below its rounding
+    torch.testing.assert_close(stacked.R, flat.R, rtol=0, atol=1e-7)
+    torch.testing.assert_close(stacked.t, flat.t, rtol=0, atol=1e-7)
+    torch.testing.assert_close(stacked.cost, flat.cost, rtol=1e-8, atol=0)
     probe = torch.randn(3, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     grads = []
-    for result in (merged, full):
+    for result in (stacked, flat):
         loss = (result.R[0] * probe[:, :3]).sum() + (result.t[0] * probe[:, 3]).sum()
         grads.append(torch.autograd.grad(loss, (output.kp_offsets, output.conf_logits), retain_graph=True))
     for a, b in zip(*grads):
         assert a.abs().sum() > 0
-        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9 * b.abs().max().item())
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item())
 
 
 def test_inference_refinement_in_float32_agrees_with_the_float64_optimum():
@@ -127,7 +138,7 @@ def test_inference_refinement_in_float32_agrees_with_the_float64_optimum():
     config = FusionConfig()  # the default refinement: a robust kernel over every candidate
     assert config.wpnp_robust is not None
     R0, t0 = torch.from_numpy(start.R)[None], torch.from_numpy(start.t)[None]
-    exact = refine_poses([inst], [kp3d[0]], R0, t0, K, robust=config.wpnp_robust, top=config.wpnp_top)
+    exact = refine_poses([inst], [kp3d[0]], R0, t0, K, robust=config.wpnp_robust)
     assert exact.converged.all() and refined.R.dtype == np.float64
     assert np.abs(refined.t - exact.t[0].numpy()).max() < 1e-5  # metres, at about 1 m
     assert np.abs(refined.R - exact.R[0].numpy()).max() < 1e-5

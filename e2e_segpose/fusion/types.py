@@ -127,7 +127,7 @@ class FusionConfig:
     ransac_iterations: int = 100
     ransac_confidence: float = 0.99
     wpnp_kernel: str = "cauchy"
-    wpnp_threshold: float = 3.0
+    wpnp_threshold: float = 2.0
     wpnp_adaptive: bool = False
     wpnp_min_confidence: float = 0.0
     wpnp_top: int = 0

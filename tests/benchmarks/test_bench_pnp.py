@@ -31,9 +31,10 @@ Groups ``wpnp-5-objects-1-images`` and ``-8-images`` (issue 11, goal 1) time the
 strategies on a batch of one and of eight images of five objects each (the 76 x 76 grid of
 ``tests/benchmarks/test_bench_fusion.py``, 10 % of each object's cells corrupted), as
 ``segpose eval --batch-size`` scores them: ``detection`` (the instances, shared by the
-strategies), ``B-10`` and ``wpnp`` through ``estimate_poses`` (``wpnp`` refines all the batch's
-instances in one call); ``wpnp``'s ``extra_info["ratio_to_b10"]`` is its strategy time over
-B-10's, detection subtracted from both.
+strategies), ``B-10``, ``wpnp`` (its default robust refinement over every candidate) and
+``wpnp-l2`` (the least-squares refinement over the merged candidates, ``wpnp_kernel="l2"``)
+through ``estimate_poses`` (``wpnp`` refines all the batch's instances in one call); their
+``extra_info["ratio_to_b10"]`` is the strategy time over B-10's, detection subtracted from both.
 
 The comparison is per CPU core: torch runs with one thread during these benchmarks (restored
 afterwards), as the OpenCV loop uses one core; set ``SEGPOSE_BENCH_THREADS`` to change it.
@@ -54,6 +55,7 @@ import torch
 from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.fusion.synthetic import painted_scene
+from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.layers import weighted_pnp
 from e2e_segpose.layers.camera import project_points
 from e2e_segpose.layers.epnp import weighted_epnp
@@ -244,7 +246,7 @@ IMAGES_PER_BATCH = 8
 
 
 @pytest.mark.parametrize("images", [1, IMAGES_PER_BATCH], ids=["1-image", f"{IMAGES_PER_BATCH}-images"])
-@pytest.mark.parametrize("strategy", ["detection", "B-10", "wpnp"])
+@pytest.mark.parametrize("strategy", ["detection", "B-10", "wpnp-l2", "wpnp"])
 def test_bench_wpnp_against_b10_per_object(benchmark, strategy_scene, strategy, images):
     output, kp3d = strategy_scene
     benchmark.group = f"wpnp-5-objects-{images}-images"
@@ -254,12 +256,13 @@ def test_bench_wpnp_against_b10_per_object(benchmark, strategy_scene, strategy, 
         if strategy == "detection":
             found = benchmark.pedantic(detect_instances, (batch, IMAGE_SIZE), rounds=20, warmup_rounds=2)
         else:
-            args = (batch, kp3d, cameras, IMAGE_SIZE, strategy)
-            found = benchmark.pedantic(estimate_poses, args, rounds=20, warmup_rounds=2)
+            config = FusionConfig(wpnp_kernel="l2") if strategy == "wpnp-l2" else None
+            args = (batch, kp3d, cameras, IMAGE_SIZE, strategy.removesuffix("-l2"))
+            found = benchmark.pedantic(estimate_poses, args, {"config": config}, rounds=20, warmup_rounds=2)
     assert [len(image) for image in found] == [len(STRATEGY_OBJECTS)] * images
     key = (strategy, images)
     _minimum[key] = benchmark.stats.stats.min
     benchmark.extra_info["ms_per_object"] = 1e3 * _minimum[key] / (images * len(STRATEGY_OBJECTS))
-    if strategy == "wpnp":
+    if strategy.startswith("wpnp"):
         detection = _minimum[("detection", images)]
         benchmark.extra_info["ratio_to_b10"] = (_minimum[key] - detection) / (_minimum[("B-10", images)] - detection)
