@@ -20,7 +20,9 @@ seed = 0
 
 ``image_width`` / ``image_height`` are the size of the dataset's images (the camera ``K`` is
 for that size); ``input_width`` / ``input_height`` the network input, to which images are
-resized. Unknown tables or keys are errors, so a typo cannot silently fall back to a default.
+resized. Unknown tables or keys are errors, so a typo cannot silently fall back to a default,
+and every value is checked against its field's type annotation (:func:`check_field_types`), so
+``lr = "fast"`` is refused on reading, naming ``[optim] lr``.
 A checkpoint stores its recipe as :meth:`Recipe.to_dict` and reads it back with
 :meth:`Recipe.from_dict`, so a key added after the checkpoint was written takes its default.
 The shipped recipe files (``train/recipes/``) are read by ``e2e_segpose.train.recipe``.
@@ -28,10 +30,13 @@ The shipped recipe files (``train/recipes/``) are read by ``e2e_segpose.train.re
 
 from __future__ import annotations
 
+import math
+import types
+import typing
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-__all__ = ["Recipe", "ModelConfig", "DataConfig", "OptimConfig", "LossConfig"]
+__all__ = ["Recipe", "ModelConfig", "DataConfig", "OptimConfig", "LossConfig", "check_field_types"]
 
 OPTIMIZERS = ("sgd", "adam")
 """``sgd`` (the paper's: momentum and weight decay) or ``adam`` (momentum = beta1; CPU demos)."""
@@ -39,10 +44,95 @@ PRECISIONS = ("fp32", "bf16")
 """Training forward pass in float32 (the paper), or under bfloat16 autocast (the losses stay float32)."""
 
 
+class _Mismatch(Exception):
+    """A value that does not fit a type annotation (caught by :func:`check_field_types`)."""
+
+
+def _conform(value: Any, hint: Any) -> Any:
+    """``value`` as the annotation ``hint`` holds it (lists become tuples, ints floats), or :class:`_Mismatch`.
+
+    Understands what the recipe tables use: ``bool``, ``int``, ``float``, ``str``, ``None``,
+    ``tuple[X, ...]``, ``dict[...]``, unions (``X | None``) and ``Any``. A bool is not a number.
+    """
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for option in typing.get_args(hint):
+            try:
+                return _conform(value, option)
+            except _Mismatch:
+                continue
+        raise _Mismatch
+    if origin is tuple:
+        item = typing.get_args(hint)[0]
+        if not isinstance(value, (list, tuple)):
+            raise _Mismatch
+        return tuple(_conform(v, item) for v in value)
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise _Mismatch
+        return value
+    if hint is type(None):
+        if value is not None:
+            raise _Mismatch
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise _Mismatch
+        return float(value)
+    if hint is int and isinstance(value, bool):
+        raise _Mismatch
+    if not isinstance(value, hint):
+        raise _Mismatch
+    return value
+
+
+def _describe(hint: Any) -> str:
+    """The annotation ``hint`` in a recipe writer's words: ``"a number"``, ``"a list of integers"``..."""
+    words = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(h) for h in typing.get_args(hint) if h is not type(None))
+    if origin is tuple:
+        item = _describe(typing.get_args(hint)[0])
+        return "a list of " + {"an integer": "integers", "a finite number": "finite numbers"}.get(item, item)
+    if origin is dict or hint is dict:
+        return "a table"
+    return words.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def check_field_types(config: Any, where: str) -> None:
+    """Check every field of the dataclass instance ``config`` against its type annotation.
+
+    Values are stored as their annotation holds them (a list as a tuple, an integer as a
+    float where a float is asked for), so a recipe file's ``lr = 1`` is the float ``1.0``.
+
+    Args:
+        config: a (frozen) dataclass instance.
+        where: how the message names its table, e.g. ``"recipe [optim]"``.
+
+    Raises:
+        ValueError: a field's value has another type, naming ``where``, the key, the type
+            expected and the value (``recipe [optim] lr must be a finite number, got 'fast'``).
+    """
+    hints = typing.get_type_hints(type(config))
+    for f in fields(config):
+        value = getattr(config, f.name)
+        try:
+            conformed = _conform(value, hints[f.name])
+        except _Mismatch:
+            raise ValueError(f"{where} {f.name} must be {_describe(hints[f.name])}, got {value!r}") from None
+        object.__setattr__(config, f.name, conformed)
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     backbone: str = "darknet53"
     num_keypoints: int = 8
+
+    def __post_init__(self) -> None:
+        check_field_types(self, "recipe [model]")
 
 
 @dataclass(frozen=True)
@@ -56,12 +146,7 @@ class DataConfig:
     canonical_symmetric: bool = False
 
     def __post_init__(self) -> None:
-        if self.symmetric_ids is not None:
-            object.__setattr__(self, "symmetric_ids", tuple(int(i) for i in self.symmetric_ids))
-        if not isinstance(self.canonical_symmetric, bool):
-            raise ValueError(
-                f"recipe [data] canonical_symmetric must be true or false, got {self.canonical_symmetric!r}"
-            )
+        check_field_types(self, "recipe [data]")
         for name in ("input_width", "input_height"):
             value = getattr(self, name)
             if value <= 0 or value % 32:
@@ -97,19 +182,17 @@ class OptimConfig:
     channels_last: bool = False
 
     def __post_init__(self) -> None:
+        check_field_types(self, "recipe [optim]")
         if self.epochs <= 0 or self.batch_size <= 0:
             raise ValueError(
                 f"recipe [optim] epochs and batch_size must be positive, got {self.epochs}, {self.batch_size}"
             )
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"recipe [optim] optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if not isinstance(self.channels_last, bool):
-            raise ValueError(f"recipe [optim] channels_last must be true or false, got {self.channels_last!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"recipe [optim] precision must be one of {PRECISIONS}, got {self.precision!r}")
         if any(not 0.0 < m <= 1.0 for m in self.lr_milestones):
             raise ValueError(f"recipe [optim] lr_milestones must be fractions in (0, 1], got {self.lr_milestones}")
-        object.__setattr__(self, "lr_milestones", tuple(float(m) for m in self.lr_milestones))
 
     def milestone_epochs(self) -> list[int]:
         """Epoch indices after which the learning rate is multiplied by ``lr_factor``."""
@@ -122,6 +205,9 @@ class LossConfig:
     gamma: float = 1.0
     tau: float = 2.0
     focal_gamma: float = 2.0
+
+    def __post_init__(self) -> None:
+        check_field_types(self, "recipe [loss]")
 
 
 @dataclass(frozen=True)
@@ -136,6 +222,9 @@ class Recipe:
     extra: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     name: str = "recipe"
+
+    def __post_init__(self) -> None:
+        check_field_types(self, "recipe")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form (TOML/JSON-serialisable; stored in checkpoints)."""
@@ -167,12 +256,9 @@ class Recipe:
                     f"recipe {name!r}: unknown key(s) {sorted(bad)} in [{key}]; allowed {sorted(allowed)}"
                 )
             kwargs[key] = config_cls(**table)
-        extra = dict(raw.get("extra", {}))
-        extra.update({t: raw[t] for t in extra_tables if t in raw})
+        extra = raw.get("extra", {})
+        if isinstance(extra, dict):  # anything else is refused by the type check
+            extra = {**extra, **{t: raw[t] for t in extra_tables if t in raw}}
         return cls(
-            augment=dict(raw.get("augment", {})),
-            extra=extra,
-            seed=int(raw.get("seed", 0)),
-            name=str(raw.get("name", name)),
-            **kwargs,
+            augment=raw.get("augment", {}), extra=extra, seed=raw.get("seed", 0), name=raw.get("name", name), **kwargs
         )
