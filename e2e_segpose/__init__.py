@@ -18,8 +18,8 @@ The modules, bottom to top; each imports only modules of the lines before its ow
    weighted PnP, the pinhole camera, the SO(3) exponential;
 2. ``geometry`` -- projections (from ``layers``), camera and pose matrices, random rotations;
    ``symmetry`` -- continuous symmetries and canonical poses; ``recipe`` -- training recipes;
-   ``files`` -- atomic file writes (with the user's umask); ``frame_alignment`` -- the rigid
-   transform between two samplings of a surface;
+   ``files`` -- atomic file writes (with the user's umask), the run-folder lock; ``device`` --
+   where to run; ``frame_alignment`` -- the rigid transform between two samplings of a surface;
 3. ``objects`` -- ``ObjectModel``: mesh, surface points, keypoints, diameter, symmetry;
    ``bop_results`` -- BOP'19 results files;
 4. ``model`` -- ``SegPoseNet``, its output ``SegPoseOutput``, the authors' and this project's
@@ -29,7 +29,7 @@ The modules, bottom to top; each imports only modules of the lines before its ow
    ``fusion`` -- output -> instances -> correspondences (NF, HC, B-n, oracle) -> RANSAC-EPnP;
 6. ``wpnp`` -- the ``wpnp`` strategy (RANSAC poses refined by the weighted PnP);
    ``diagnostics`` -- keypoint errors; ``visualize`` -- the paper's Fig. 3 rows;
-   ``trained`` -- a checkpoint paired with a dataset's objects; ``device`` -- where to run;
+   ``trained`` -- a checkpoint paired with a dataset's objects;
    ``authors_data`` -- the authors' keypoint files in the BOP frames; ``self_check`` -- their
    candidates against the ground truth;
 7. ``estimate`` -- ``infer`` (the network once per batch) and ``score`` (every strategy on its output);

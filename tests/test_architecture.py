@@ -12,11 +12,11 @@ FOLDERS = {"e2e_segpose": "e2e_segpose", "layers": "e2e_segpose.layers", "train"
 
 LEVELS = [
     {"layers"},
-    {"geometry", "symmetry", "recipe", "files", "frame_alignment"},
+    {"geometry", "symmetry", "recipe", "files", "device", "frame_alignment"},
     {"objects", "bop_results"},
     {"model"},
     {"data", "losses", "metrics", "fusion"},
-    {"wpnp", "diagnostics", "visualize", "trained", "device", "authors_data", "self_check"},
+    {"wpnp", "diagnostics", "visualize", "trained", "authors_data", "self_check"},
     {"estimate"},
     {"evaluate", "predict"},
     {"authors_eval"},

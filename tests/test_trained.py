@@ -47,3 +47,19 @@ def test_match_objects_refuses_meshes_swapped_under_the_same_ids(objects):
 def test_match_objects_refuses_symmetric_ids_that_name_no_object(objects):
     with pytest.raises(ValueError, match=r"symmetric_ids \[42\] name no object of the data"):
         match_objects([ObjectRecord.of(objects[0])], objects, symmetric_ids=[1, 42])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_cuda_is_blamed_on_the_device_not_the_checkpoint(objects, tmp_path):
+    from e2e_segpose.predict import Predictor
+
+    path = save_checkpoint(
+        tmp_path / "c.pt", Checkpoint(SegPoseNet(1, backbone="tiny"), Recipe(), [ObjectRecord.of(objects[0])])
+    )
+    for load in (
+        lambda: load_trained(path, objects, device="cuda"),
+        lambda: Predictor.from_checkpoint(path, device="cuda"),
+    ):
+        with pytest.raises(ValueError, match="^device: 'cuda' asks for CUDA, which is not available") as caught:
+            load()
+        assert "damaged" not in str(caught.value)

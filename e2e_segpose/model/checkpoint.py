@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from e2e_segpose.device import select_device
 from e2e_segpose.files import atomic_write
 from e2e_segpose.model.network import SegPoseNet
 from e2e_segpose.objects import ObjectModel
@@ -212,10 +213,16 @@ def expected_shapes(model: torch.nn.Module) -> dict[str, torch.Size]:
 
 
 def read_weights_only(path: str | os.PathLike, map_location: Any = "cpu") -> Any:
-    """``torch.load(path, weights_only=True)``; ``FileNotFoundError`` if missing, ``ValueError`` if unreadable."""
+    """``torch.load(path, weights_only=True)``; ``FileNotFoundError`` if missing, ``ValueError`` if unreadable.
+
+    A ``map_location`` that names a device is checked first (:func:`~e2e_segpose.device.select_device`):
+    ``"cuda"`` on a machine without CUDA is a ``ValueError`` saying so, not an unreadable file.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    if isinstance(map_location, (str, torch.device)):
+        select_device(str(map_location))
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for foreign files
@@ -391,7 +398,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> Check
         FileNotFoundError: ``path`` does not exist.
         ValueError: the file is not one of this project's checkpoints, its state dict does not
             fit its architecture (the message names the first mismatching key), or its recipe,
-            objects or ``extra`` entry cannot be read (naming the entry).
+            objects or ``extra`` entry cannot be read (naming the entry), or ``map_location``
+            is not a device of this machine (``"cuda"`` without CUDA: said so).
     """
     source = str(path)
     payload = read_weights_only(path, map_location)
