@@ -18,11 +18,24 @@ those listed before it:
   imported on first use);
 - ``pnp``: ``weighted_pnp`` and ``WeightedPnP``: input checks, degenerate problems, the
   ``BACKENDS`` table, the implicit gradient;
+- ``pose_kl``: ``pose_kl_loss``, the negative log-likelihood of the true pose under the
+  distribution the cost defines (Monte-Carlo or Laplace log-partition), and ``pose_energy``;
 - ``synthetic``: random problems with known poses, for tests, benchmarks and examples.
 """
 
 from .pnp import BACKENDS, WeightedPnP, weighted_pnp
+from .pose_kl import PoseKL, pose_energy, pose_kl_loss
 from .robust import RobustKernel
 from .types import PnPProblem, PnPResult
 
-__all__ = ["BACKENDS", "PnPProblem", "PnPResult", "RobustKernel", "WeightedPnP", "weighted_pnp"]
+__all__ = [
+    "BACKENDS",
+    "PnPProblem",
+    "PnPResult",
+    "PoseKL",
+    "RobustKernel",
+    "WeightedPnP",
+    "pose_energy",
+    "pose_kl_loss",
+    "weighted_pnp",
+]

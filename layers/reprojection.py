@@ -276,7 +276,10 @@ def _reweighted(
     Returns:
         ``sqrt(W)`` ``(B, 2, M)``; ``E / sqrt(W)`` ``(B, 2, M)`` (0 where ``W = 0``); the
         curvature ``S_m / sqrt(W_i W_j)`` as ``(xx, xy, yy)`` ``(B, 3, M)``, ``None`` for least
-        squares; the cost ``(B,)``.
+        squares; the cost ``(B,)``. Under least squares with candidates the cost is that of the
+        merged points, ``sum W |u - xbar|^2``: the full cost less the candidates' weighted scatter
+        about their means ``xbar``, a constant of the problem, which would otherwise drown the
+        solver's cost comparisons in its rounding (:func:`weighted_cost` gives the full cost).
     """
     terms, difference, weighted = _kernel_terms(problem, u, kernel)
     scaled = problem.weight.square() * terms.first[:, None]  # rho' w^2
@@ -286,9 +289,9 @@ def _reweighted(
     positive = W > 0
     root = torch.where(positive, torch.where(positive, W, 1.0).sqrt(), 0.0)
     residual = E / torch.where(positive, root, 1.0)
+    if kernel == "l2":  # the merged points' cost: the candidates' scatter about their means left out
+        return root, residual, None, residual.square().sum((1, 2))
     cost = terms.value.flatten(1).sum(-1)
-    if kernel == "l2":
-        return root, residual, None, cost
     gradient = problem.weight * weighted  # w^2 r per coordinate
     gx, gy = gradient.unbind(1)
     second = 2 * terms.second

@@ -50,12 +50,16 @@ def test_collapsed_model_matches_autodiff_over_every_candidate(kind):
     problem = planar(PnPProblem(x3d, x2d, w, P.K))
     model = quadratic_model(problem, pose_matrix(P.R, P.t), kind)
     zero = torch.zeros(6, dtype=F64)
+    w2 = w.square()
+    mean = (w2 * x2d).sum(2, keepdim=True) / w2.sum(2, keepdim=True)
+    scatter = (w2 * (x2d - mean).square()).sum((1, 2, 3))  # least squares leaves it out of the model's cost
+    full = model.cost + scatter if kind == "l2" else model.cost
     for b in range(3):
         args = (b, kind, x3d, x2d, w, P.K, P.R, P.t)
-        torch.testing.assert_close(model.cost[b], 2 * _half_cost(zero, *args), rtol=1e-13, atol=0)
+        torch.testing.assert_close(full[b], 2 * _half_cost(zero, *args), rtol=1e-13, atol=0)
         torch.testing.assert_close(model.gradient[b], torch.func.grad(_half_cost)(zero, *args), rtol=1e-10, atol=1e-8)
         torch.testing.assert_close(model.hessian[b], torch.func.hessian(_half_cost)(zero, *args), rtol=1e-9, atol=1e-5)
-    torch.testing.assert_close(weighted_cost(problem, pose_matrix(P.R, P.t), kind), model.cost, rtol=1e-13, atol=0)
+    torch.testing.assert_close(weighted_cost(problem, pose_matrix(P.R, P.t), kind), full, rtol=1e-13, atol=0)
     assert (torch.linalg.eigvalsh(model.gauss_newton) > 0).all()
 
 
