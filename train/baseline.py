@@ -24,6 +24,7 @@ from tqdm import tqdm
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.targets import class_pixel_frequencies, median_frequency_weights
 from e2e_segpose.data.workers import quiet_worker, starting_workers
+from e2e_segpose.files import atomic_write_bytes
 from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.model.checkpoint import Camera, Checkpoint, ObjectRecord
@@ -31,7 +32,7 @@ from e2e_segpose.objects import ObjectModel
 from e2e_segpose.recipe import OptimConfig, Recipe
 from e2e_segpose.train import distributed
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, collate, training_split
-from e2e_segpose.train.loop import CHECKPOINT_NAME, TrainingRun, fit
+from e2e_segpose.train.loop import CHECKPOINT_NAME, TrainingRun, fit, refuse_overwrite
 
 __all__ = [
     "train_baseline",
@@ -116,16 +117,9 @@ def training_class_weights(dataset: TrainingSet, cache: Path) -> torch.Tensor:
         dataset.objects,
     )
     weights = median_frequency_weights(frequencies)
-    cache.write_text(
-        json.dumps(
-            {
-                "objects": names,
-                "frequencies": np.asarray(frequencies).tolist(),
-                "weights": np.asarray(weights).tolist(),
-            },
-            indent=2,
-        )
-    )
+    record = {"objects": names, "frequencies": np.asarray(frequencies).tolist()}
+    record["weights"] = np.asarray(weights).tolist()
+    atomic_write_bytes(cache, json.dumps(record, indent=2).encode("utf-8"))
     return torch.as_tensor(np.asarray(weights), dtype=torch.float32)
 
 
@@ -207,7 +201,12 @@ def train_baseline(
 def _train(
     recipe: Recipe, data_root: Path, out_dir: Path, *, resume: bool, dev: torch.device, init: str | Path | None
 ) -> list[dict[str, float]]:
-    """:func:`train_baseline` on device ``dev``, in this process's place of the process group (if any)."""
+    """:func:`train_baseline` on device ``dev``, in this process's place of the process group (if any).
+
+    What can refuse the run (the data, the recipe's network, ``init``, a finished run without
+    ``resume``) is checked before the first file is written in ``out_dir``.
+    """
+    refuse_overwrite(out_dir, resume)
     torch.manual_seed(recipe.seed)
     samples = training_split(recipe, data_root)
     objects = samples.objects
@@ -216,15 +215,15 @@ def _train(
         raise ValueError(
             f"objects {bad} do not have recipe [model] num_keypoints = {recipe.model.num_keypoints} keypoints"
         )
-    out_dir.mkdir(parents=True, exist_ok=True)
     dataset = TrainingSet(samples, objects, recipe)
     distributed.check_shard_batch(len(dataset), recipe.optim.batch_size)
-    class_weights = distributed.main_first(lambda: training_class_weights(dataset, out_dir / "class_weights.json"))
-
     model = SegPoseNet(len(objects), recipe.model.num_keypoints, backbone=recipe.model.backbone)
     continuing = resume and (out_dir / CHECKPOINT_NAME).is_file()
     if init is not None and not continuing:
         initial_weights(model, init, objects)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    class_weights = distributed.main_first(lambda: training_class_weights(dataset, out_dir / "class_weights.json"))
     model = prepare_model(model.to(dev), recipe.optim)
     criterion = paper_loss(recipe, class_weights.to(dev))
     forward_model = distributed.wrap(model, dev)

@@ -23,6 +23,11 @@ history stored in the checkpoint, so an epoch interrupted before its checkpoint 
 never logged twice. The run must keep its recipe: only the keys of :data:`RESUMABLE_CHANGES`
 may differ from the checkpoint's (anything else is refused, naming the keys). Without a
 checkpoint to continue, ``resume=True`` says so and starts a new run.
+
+The training commands hold their run folder with :func:`run_folder`: one run at a time (a lock
+that dies with its process), the temporary files of a killed writer removed, and a folder whose
+``history.csv`` has lost its ``checkpoint.pt`` refused unless forced, so that its history is not
+overwritten by accident.
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -38,7 +44,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from e2e_segpose.files import atomic_write_bytes
+from e2e_segpose.files import atomic_write_bytes, folder_lock, remove_temp_files
 from e2e_segpose.model import load_checkpoint, save_checkpoint
 from e2e_segpose.model.checkpoint import Checkpoint
 from e2e_segpose.recipe import Recipe
@@ -48,6 +54,8 @@ from e2e_segpose.train.history import plot_history, write_history_csv
 __all__ = [
     "TrainingRun",
     "fit",
+    "run_folder",
+    "refuse_overwrite",
     "export_weights",
     "install_pretrained",
     "recipe_differences",
@@ -56,6 +64,7 @@ __all__ = [
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+HISTORY_NAME = "history.csv"
 
 RESUMABLE_CHANGES = ("optim.epochs", "optim.num_workers")
 """The recipe keys a resumed run may change: the number of epochs (to train longer or stop sooner;
@@ -169,14 +178,11 @@ def fit(
     main = distributed.is_main()
     run.out_dir.mkdir(parents=True, exist_ok=True)
     start, history = 0, []
+    refuse_overwrite(run.out_dir, resume)
     if run.checkpoint_path.exists():
-        if not resume:
-            raise ValueError(
-                f"{run.out_dir} already holds a training run ({CHECKPOINT_NAME}); pass --resume or another --out"
-            )
         start, history = _restore(run)
         if main:
-            write_history_csv(history, run.out_dir / "history.csv")  # the log matches the checkpoint
+            write_history_csv(history, run.out_dir / HISTORY_NAME)  # the log matches the checkpoint
             plot_history(history, run.out_dir / "loss.png", title=run.title)
     elif resume and main:
         print(f"{run.title}: no {CHECKPOINT_NAME} in {run.out_dir} to resume; starting a new run", file=sys.stderr)
@@ -220,11 +226,51 @@ def fit(
         if main:
             state = replace(run.checkpoint, epoch=epoch, optimizer=run.optimizer.state_dict(), history=history)
             save_checkpoint(run.checkpoint_path, state)
-            write_history_csv(history, run.out_dir / "history.csv")
+            write_history_csv(history, run.out_dir / HISTORY_NAME)
             plot_history(history, run.out_dir / "loss.png", title=run.title)
             tqdm.write(f"{desc}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k.startswith("loss")))
         distributed.barrier()  # no process starts the next epoch before this one's checkpoint is written
     return history
+
+
+def refuse_overwrite(out_dir: Path, resume: bool) -> None:
+    """Refuse to start a new run where one has a checkpoint: a finished run is never overwritten by accident.
+
+    Raises:
+        ValueError: ``out_dir`` holds a ``checkpoint.pt`` and not ``resume``.
+    """
+    if (out_dir / CHECKPOINT_NAME).exists() and not resume:
+        raise ValueError(f"{out_dir} already holds a training run ({CHECKPOINT_NAME}); pass --resume or another --out")
+
+
+@contextmanager
+def run_folder(out_dir: str | Path, *, resume: bool, force: bool = False) -> Iterator[Path]:
+    """Hold the run folder ``out_dir`` for one training run while inside; yields it as a ``Path``.
+
+    In this order: the folder's lock (:func:`~e2e_segpose.files.folder_lock`, released when this
+    process ends however it ends), then the temporary files that dead writers left (a checkpoint
+    being written when its process was killed) are removed, then a folder that holds a
+    ``history.csv`` but no ``checkpoint.pt`` is refused unless ``force``: there is nothing to
+    resume, and a new run would overwrite that history. Under ``torchrun`` the main process
+    alone holds the folder (the others write nothing).
+
+    Raises:
+        FolderInUse: another training run holds the folder (an ``OSError``).
+        ValueError: history without a checkpoint, and not ``force``.
+    """
+    out = Path(out_dir)
+    if not distributed.is_main():
+        yield out
+        return
+    with folder_lock(out, "training run"):
+        remove_temp_files(out, dead_writers_only=True)
+        if (out / HISTORY_NAME).is_file() and not (out / CHECKPOINT_NAME).exists() and not force:
+            wanted = "--resume has nothing to resume" if resume else "a new run would overwrite it"
+            raise ValueError(
+                f"{out} holds a training history ({HISTORY_NAME}) but no {CHECKPOINT_NAME}: {wanted}; "
+                "pass --force to start a new run over it, or use another --out"
+            )
+        yield out
 
 
 def _write_recipe(checkpoint: Checkpoint, path: Path) -> None:
@@ -259,6 +305,6 @@ def install_pretrained(checkpoint: str | Path, out_dir: Path, recipe: Recipe) ->
             raise ValueError(f"{checkpoint} was trained with recipe {key} {theirs!r}, not {ours!r}")
     out_dir.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out_dir / CHECKPOINT_NAME, stored)
-    write_history_csv(stored.history, out_dir / "history.csv")
+    write_history_csv(stored.history, out_dir / HISTORY_NAME)
     plot_history(stored.history, out_dir / "loss.png", title=f"train {stored.recipe.name} (pretrained)")
     return out_dir / CHECKPOINT_NAME

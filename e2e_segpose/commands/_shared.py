@@ -18,7 +18,7 @@ STRATEGY_HELP = "NF, HC, B-<n> (n >= 1, e.g. B-10), oracle, wpnp or wpnp-<n> (ca
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--data``, ``--out``, ``--resume``, ``--device`` and ``--epochs`` of a training command."""
+    """``--data``, ``--out``, ``--resume``, ``--force``, ``--device`` and ``--epochs`` of a training command."""
     parser.add_argument(
         "--data", required=True, type=existing_dir, help="BOP dataset root (holds models/ and the recipe's split)"
     )
@@ -26,6 +26,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", required=True, type=out_dir, help="output folder: checkpoint.pt, history.csv, loss.png"
     )
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="start a new run in an OUT that holds a history.csv without its checkpoint.pt (overwrites that history)",
+    )
     add_device_argument(parser)
     parser.add_argument("--epochs", type=positive_int, default=None, help="override the recipe's number of epochs")
     parser.set_defaults(resumable=True)

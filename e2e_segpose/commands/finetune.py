@@ -17,17 +17,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
+    from e2e_segpose.train.loop import run_folder
 
     recipe, config = load_e2e_recipe(args.recipe)
-    history = finetune(
-        args.checkpoint,
-        with_epochs(recipe, args.epochs),
-        config,
-        args.data,
-        args.out,
-        resume=args.resume,
-        device=args.device,
-    )
+    with run_folder(args.out, resume=args.resume, force=args.force):
+        history = finetune(
+            args.checkpoint,
+            with_epochs(recipe, args.epochs),
+            config,
+            args.data,
+            args.out,
+            resume=args.resume,
+            device=args.device,
+        )
     print(
         f"fine-tuned {counted(history[-1]['epoch'], 'epoch')}; final loss {history[-1]['loss']:.4f}; "
         f"checkpoint in {args.out}/checkpoint.pt"

@@ -27,10 +27,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.distributed import is_main
+    from e2e_segpose.train.loop import run_folder
     from e2e_segpose.train.recipe import load_recipe
 
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
-    history = train_baseline(recipe, args.data, args.out, resume=args.resume, device=args.device, init=args.init)
+    with run_folder(args.out, resume=args.resume, force=args.force):
+        history = train_baseline(recipe, args.data, args.out, resume=args.resume, device=args.device, init=args.init)
     if is_main():
         print(
             f"trained {counted(history[-1]['epoch'], 'epoch')}; final loss {history[-1]['loss']:.4f}; "

@@ -7,7 +7,19 @@ import sys
 from pathlib import Path
 
 LAYERS = Path(__file__).resolve().parents[2] / "layers"
-ORDER = ["types", "robust", "camera", "so3", "reprojection", "epnp", "lm", "theseus_backend", "pnp", "pose_kl", "synthetic"]
+ORDER = [
+    "types",
+    "robust",
+    "camera",
+    "so3",
+    "reprojection",
+    "epnp",
+    "lm",
+    "theseus_backend",
+    "pnp",
+    "pose_kl",
+    "synthetic",
+]
 """The modules, bottom first: each may import only those before it."""
 OPTIONAL = {"theseus_backend": {"theseus"}}
 """Third-party packages a module may import inside a function (imported on first use)."""
