@@ -18,7 +18,6 @@ ground-truth foreground cells of the test images (labelled as in training,
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 
 from e2e_segpose.data.targets import GridTargets
+from e2e_segpose.files import atomic_write_bytes, atomic_write_csv
 from e2e_segpose.metrics import markdown_table, table_number
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
 from e2e_segpose.objects import ObjectModel
@@ -139,10 +139,6 @@ def write_keypoint_table(rows: Sequence[dict[str, float | int | str]], out_dir: 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     header = list(rows[0])
-    with (out / "keypoints.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=header)
-        writer.writeheader()
-        writer.writerows(rows)
-    (out / "keypoints.md").write_text(
-        markdown_table(header, [[table_number(v) for v in row.values()] for row in rows])
-    )
+    atomic_write_csv(out / "keypoints.csv", rows)
+    table = markdown_table(header, [[table_number(v) for v in row.values()] for row in rows])
+    atomic_write_bytes(out / "keypoints.md", table.encode("utf-8"))

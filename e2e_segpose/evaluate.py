@@ -19,7 +19,6 @@ detection plus that strategy's own time; :func:`write_bop_files` writes them, on
 from __future__ import annotations
 
 import copy
-import csv
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ from e2e_segpose.data.targets import GridTargets, make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.diagnostics import KeypointDiagnostics, write_keypoint_table
 from e2e_segpose.estimate import Estimates, Inference, infer, score
+from e2e_segpose.files import atomic_write_bytes, atomic_write_csv, atomic_write_path
 from e2e_segpose.fusion.types import Correspondences, FusionConfig, PoseEstimate, parse_strategy
 from e2e_segpose.metrics import (
     InstanceResult,
@@ -335,8 +335,8 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
     for name, scores in evaluation.strategies.items():
         table = results_table(scores.results, names)
         slug = _slug(name)
-        write_table_csv(table, out / f"table_{slug}.csv")
-        write_table_markdown(table, out / f"table_{slug}.md")
+        for suffix, write in (("csv", write_table_csv), ("md", write_table_markdown)):
+            atomic_write_path(out / f"table_{slug}.{suffix}", lambda tmp, write=write, table=table: write(table, tmp))
         rows.append(
             {
                 "strategy": name,
@@ -348,11 +348,8 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
                 "depth est/gt": _rounded_or_blank(median_depth_ratio(scores.results)),
             }
         )
-    with (out / "summary.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    (out / "summary.md").write_text(markdown_table(list(rows[0]), [list(row.values()) for row in rows]))
+    atomic_write_csv(out / "summary.csv", rows)
+    atomic_write_bytes(out / "summary.md", markdown_table(list(rows[0]), [list(r.values()) for r in rows]).encode())
     timings = {
         "images": evaluation.images,
         "network_ms_per_image_mean": float(np.mean(evaluation.network_ms)),
@@ -362,7 +359,7 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, objec
         "fusion_ms_per_object": {row["strategy"]: row["fusion ms/object"] for row in rows},
         "images_without_keypoint_targets": evaluation.keypoints.skipped if evaluation.keypoints is not None else 0,
     }
-    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+    atomic_write_bytes(out / "timings.json", json.dumps(timings, indent=2).encode("utf-8"))
     keypoints = evaluation.keypoints.rows() if evaluation.keypoints is not None else []
     if keypoints:
         write_keypoint_table(keypoints, out)

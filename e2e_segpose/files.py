@@ -15,9 +15,11 @@ released by the system when the process dies, however it dies).
 
 from __future__ import annotations
 
+import csv
+import io
 import os
 import secrets
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
@@ -28,6 +30,7 @@ __all__ = [
     "FolderInUse",
     "atomic_write",
     "atomic_write_bytes",
+    "atomic_write_csv",
     "atomic_write_path",
     "folder_lock",
     "remove_temp_files",
@@ -125,6 +128,15 @@ def _os_error_behind(exc: BaseException) -> OSError | None:
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (:func:`atomic_write`)."""
     return atomic_write(path, lambda handle: handle.write(data))
+
+
+def atomic_write_csv(path: str | Path, rows: Sequence[Mapping[str, object]]) -> Path:
+    """Write ``rows`` as a UTF-8 CSV table (columns: the first row's keys) atomically to ``path``."""
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return atomic_write_bytes(path, text.getvalue().encode("utf-8"))
 
 
 def _writer_alive(name: str) -> bool:

@@ -14,6 +14,7 @@ import torch
 from e2e_segpose.data.resize import resize_intrinsics
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.estimate import infer, score
+from e2e_segpose.files import atomic_write_bytes
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import check_camera_matrix
 from e2e_segpose.model import SegPoseNet, load_checkpoint
@@ -211,5 +212,5 @@ class Predictor:
 
 
 def write_predictions(predictions: dict[str, Sequence[dict[str, Any]]], path: str | Path) -> None:
-    """Write ``{image name: [pose dicts]}`` as indented JSON."""
-    Path(path).write_text(json.dumps(predictions, indent=2))
+    """Write ``{image name: [pose dicts]}`` as indented JSON (atomically)."""
+    atomic_write_bytes(path, json.dumps(predictions, indent=2).encode("utf-8"))

@@ -3,7 +3,6 @@ candidates, and the estimated pose drawn as the outline of the object's 3D bound
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -14,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from e2e_segpose.files import atomic_write  # noqa: E402
 from e2e_segpose.fusion.types import Correspondences, PoseEstimate  # noqa: E402
 from e2e_segpose.geometry import project_points  # noqa: E402
 
@@ -121,12 +121,10 @@ def figure_row(
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        return atomic_write(path, lambda handle: fig.savefig(handle, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def _draw_box(ax, corners_2d: np.ndarray, colour: str, style: str = "-") -> None:

@@ -328,3 +328,26 @@ def test_demo_with_a_pretrained_checkpoint_reports_what_it_ran(trained, tmp_path
     capsys.readouterr()
     assert main(args + ["--pretrained", str(tmp_path / "other.pt")]) == 2
     assert "already holds other weights" in capsys.readouterr().err
+
+
+def test_eval_on_a_full_disk_is_one_line_and_leaves_no_empty_table(trained, tiny_root, tmp_path, monkeypatch, capsys):
+    from faults import fill_disk
+
+    out = tmp_path / "eval"
+    fill_disk(monkeypatch, out)
+    args = ["eval", str(trained), "--data", str(tiny_root), "--split", "train", "--out", str(out)]
+    assert main(args + ["--strategies", "NF"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and f"cannot write {out / 'table_NF.csv'}: No space left on device" in err
+    assert not out.exists() or not any(out.iterdir())  # no file at all, so no empty one
+
+
+def test_a_second_predict_into_one_out_removes_the_first_ones_figures_only(trained, tiny_root, tmp_path, capsys):
+    first, second = sorted((tiny_root / "train" / "000000" / "rgb").iterdir())[:2]
+    out = tmp_path / "pred"
+    assert main(["predict", str(trained), str(first), "--out", str(out)]) == 0
+    (out / "notes.txt").write_text("the user's")
+    assert main(["predict", str(trained), str(second), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(["notes.txt", "poses.json", f"{second.stem}_fig3.png"])
+    assert list(json.loads((out / "poses.json").read_text())) == [second.name]
+    assert "removed the 1 figure of the previous predict" in capsys.readouterr().out

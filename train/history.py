@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import csv
-import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -12,20 +10,15 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from e2e_segpose.files import atomic_write, atomic_write_bytes  # noqa: E402
+from e2e_segpose.files import atomic_write, atomic_write_csv  # noqa: E402
 
 __all__ = ["write_history_csv", "plot_history"]
 
 
 def write_history_csv(rows: Sequence[dict[str, float]], path: Path) -> None:
     """Write one row per epoch (columns from the first row) atomically to ``path``."""
-    if not rows:
-        return
-    text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_bytes(path, text.getvalue().encode("utf-8"))
+    if rows:
+        atomic_write_csv(path, rows)
 
 
 def plot_history(rows: Sequence[dict[str, float]], path: Path, title: str = "training loss") -> None:

@@ -10,6 +10,7 @@ read from its BOP path ``.../<scene_id>/rgb/<im_id>.png`` (:func:`e2e_segpose.bo
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,7 +35,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Estimate the poses in IMAGE files. OUT/poses.json maps each image, by its path relative to the folder "
             "holding all the images (its file name when they share one), to its poses; OUT/<that path>_fig3.png "
-            "draws the paper's Fig. 3 row of each. --bop-csv also writes the poses as a BOP'19 results file."
+            "draws the paper's Fig. 3 row of each. --bop-csv also writes the poses as a BOP'19 results file. "
+            "An OUT that holds an earlier predict's poses.json is cleared of that run's output first: its "
+            "poses.json and the figures of the images it lists (no other file), once the new images are checked."
         ),
     )
     parser.add_argument("checkpoint", type=existing_file, help="checkpoint.pt written by segpose train / finetune")
@@ -113,6 +116,31 @@ def figure_names(keys: Sequence[str]) -> list[str]:
     return [f"{stem if stems.count(stem) == 1 else key}_fig3.png" for key, stem in zip(keys, stems)]
 
 
+def remove_previous_run(out: Path) -> int:
+    """Delete what an earlier ``predict`` wrote in ``out``: its ``poses.json`` and the figure of each image it
+    lists (:func:`figure_names`); other files stay. Returns how many figures were removed.
+
+    Raises:
+        ValueError: ``out/poses.json`` is not a JSON object (not a predict output), naming it.
+    """
+    poses = out / "poses.json"
+    if not poses.is_file():
+        return 0
+    try:
+        keys = json.loads(poses.read_text())
+    except (ValueError, UnicodeDecodeError):
+        keys = None
+    if not isinstance(keys, dict):
+        raise ValueError(f"{poses} is not a poses.json written by predict; remove it or use another --out")
+    root = out.resolve()
+    figures = [out / name for name in figure_names(list(keys))]
+    figures = [f for f in figures if f.is_file() and root in f.resolve().parents]  # never outside OUT
+    for figure in figures:
+        figure.unlink()
+    poses.unlink()
+    return len(figures)
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -140,6 +168,9 @@ def run(args: argparse.Namespace) -> int:
         predictor.check_image(image, path)
     config = FusionConfig(conf_threshold=args.conf_threshold)
     out = Path(args.out)
+    removed = remove_previous_run(out)
+    if removed:
+        print(f"removed the {counted(removed, 'figure')} of the previous predict in {out}")
     predictions, rows = {}, []
     for i, (key, figure, image) in enumerate(tqdm(list(zip(keys, figure_names(keys), images)), desc="predict")):
         (out / figure).parent.mkdir(parents=True, exist_ok=True)
