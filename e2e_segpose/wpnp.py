@@ -39,7 +39,7 @@ from torch.nn.utils.rnn import pad_sequence
 from e2e_segpose.fusion.types import FusionConfig, InstanceCells, PoseEstimate
 from e2e_segpose.layers import PnPResult, RobustKernel, weighted_pnp
 
-__all__ = ["stacked_candidates", "normalise_weights", "refine_poses", "refine_estimates"]
+__all__ = ["stacked_candidates", "normalise_weights", "candidate_problem", "refine_poses", "refine_estimates"]
 
 
 def _most_confident(instance: InstanceCells, top: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,6 +91,26 @@ def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return weight / mean.clamp_min(eps).view((-1,) + (1,) * (weight.dim() - 1))
 
 
+def candidate_problem(
+    instances: Sequence[InstanceCells],
+    keypoints_3d: Sequence[torch.Tensor],
+    *,
+    dtype: torch.dtype = torch.float64,
+    min_confidence: float = 0.0,
+    top: int = 0,
+    weight_power: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The weighted PnP problems of the instances: ``x3d (I, N, 3)``, ``x2d (I, N, C, 2)``, ``weight (I, N, C)``.
+
+    The weights are the confidences to ``weight_power``, 0 below ``min_confidence``, normalised
+    per instance (:func:`normalise_weights`); ``top`` keeps only each keypoint's most confident
+    candidates (:func:`stacked_candidates`). In ``dtype``, differentiable w.r.t. the instances'
+    keypoints and confidences.
+    """
+    x3d, x2d, confidence = (v.to(dtype) for v in stacked_candidates(instances, keypoints_3d, top))
+    return x3d, x2d, normalise_weights(_floored(confidence, min_confidence) ** weight_power)
+
+
 def refine_poses(
     instances: Sequence[InstanceCells],
     keypoints_3d: Sequence[torch.Tensor],
@@ -105,19 +125,16 @@ def refine_poses(
     top: int = 0,
     weight_power: float = 1.0,
 ) -> PnPResult:
-    """Weighted PnP over the candidates of each instance, from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
+    """Weighted PnP over each instance's candidates (:func:`candidate_problem`) from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
 
     ``K`` is ``(3, 3)`` or ``(I, 3, 3)`` (instances of several images may be refined together).
-    The weights are the confidences to ``weight_power``, 0 below ``min_confidence``, normalised
-    per instance (:func:`normalise_weights`); ``top`` keeps only each keypoint's most confident
-    candidates (:func:`stacked_candidates`); the cost is least squares (``robust=None``) or a
-    robust kernel of each candidate's weighted error. Runs in ``dtype`` (float64 for training,
-    where the implicit gradients need the exact optimum; float32 is enough for inference, see
-    :func:`refine_estimates`); differentiable w.r.t. the instances' keypoints and confidences
-    (implicit gradients).
+    The cost is least squares (``robust=None``) or a robust kernel of each candidate's weighted
+    error. Runs in ``dtype`` (float64 for training, where the implicit gradients need the exact
+    optimum; float32 is enough for inference, see :func:`refine_estimates`); differentiable
+    w.r.t. the instances' keypoints and confidences (implicit gradients).
     """
-    x3d, x2d, confidence = (v.to(dtype) for v in stacked_candidates(instances, keypoints_3d, top))
-    weight = normalise_weights(_floored(confidence, min_confidence) ** weight_power)
+    settings = {"min_confidence": min_confidence, "top": top, "weight_power": weight_power}
+    x3d, x2d, weight = candidate_problem(instances, keypoints_3d, dtype=dtype, **settings)
     device = x3d.device
     K, R0, t0 = (v.to(device, dtype) for v in (K, R0, t0))
     return weighted_pnp(x3d, x2d, weight, K, R0, t0, max_iters=max_iters, robust=robust)

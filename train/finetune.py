@@ -7,7 +7,14 @@ the detached predictions and seeded RANSAC-EPnP give the starting pose; the weig
 (:func:`e2e_segpose.losses.pose_loss`: ADD / ADD-S over the diameter, capped) is added to the
 paper's losses, which stay as regularisers:
 
-    L = seg_weight L_seg + beta L_pos + gamma L_conf + pose_weight L_pose
+    L = seg_weight L_seg + beta L_pos + gamma L_conf + pose_weight L_pose + kl_weight L_kl
+
+``L_kl`` (off by default) is the negative log-likelihood of the true pose under the distribution
+the weighted PnP's cost defines (:func:`e2e_segpose.layers.pose_kl_loss`, Monte-Carlo or Laplace
+log-partition), at the canonical pose of symmetric objects when the recipe trains on those; it
+trains the weights on where the pose is and how sure it is. The weights are the confidences
+normalised to mean 1 per instance, so the distribution's concentration is that of a 1 px noise
+per candidate at the mean confidence.
 
 The network runs as baseline training runs it (:func:`~e2e_segpose.train.baseline.training_forward`:
 the recipe's ``precision`` and ``channels_last``). The weighted PnP minimises least squares or,
@@ -32,19 +39,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.device import select_device
 from e2e_segpose.fusion.instances import detach_to_cpu, group_cells, instance_from_cells
 from e2e_segpose.fusion.ransac import ransac_epnp
 from e2e_segpose.fusion.selection import select_correspondences
 from e2e_segpose.fusion.types import FusionConfig, parse_strategy
-from e2e_segpose.layers import RobustKernel
+from e2e_segpose.layers import RobustKernel, pose_kl_loss, weighted_pnp
+from e2e_segpose.layers.pose_kl import KL_METHODS
 from e2e_segpose.layers.robust import KERNELS
 from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.model.checkpoint import Checkpoint, ObjectRecord
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.recipe import Recipe
+from e2e_segpose.symmetry import canonical_poses
 from e2e_segpose.train.baseline import (
     epoch_loader,
     first_camera,
@@ -53,11 +61,11 @@ from e2e_segpose.train.baseline import (
     training_forward,
     training_run,
 )
-from e2e_segpose.train.dataset import TrainingBatch, TrainingSet
+from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, training_split
 from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import load_recipe, recipe_path
 from e2e_segpose.trained import match_objects
-from e2e_segpose.wpnp import refine_poses
+from e2e_segpose.wpnp import candidate_problem
 
 __all__ = ["E2EConfig", "PoseTerm", "load_e2e_recipe", "finetune"]
 
@@ -83,6 +91,9 @@ class E2EConfig:
         robust_kernel: the weighted PnP's cost: ``"l2"`` (least squares), ``"huber"`` or ``"cauchy"``.
         robust_threshold: its threshold, pixels at the mean weight (weights normalised to mean 1
             per instance).
+        kl_weight: weight of ``L_kl`` (0: off).
+        kl_method: its log-partition, ``"mc"`` (importance sampling) or ``"laplace"``.
+        kl_samples: importance samples per instance (``"mc"``).
 
     Raises:
         ValueError: a setting out of its range, named.
@@ -99,9 +110,12 @@ class E2EConfig:
     max_iters: int = 30
     robust_kernel: str = "l2"
     robust_threshold: float = 2.0
+    kl_weight: float = 0.0
+    kl_method: str = "laplace"
+    kl_samples: int = 64
 
     def __post_init__(self) -> None:
-        for name in ("pose_weight", "seg_weight"):
+        for name in ("pose_weight", "seg_weight", "kl_weight"):
             if not (_number(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"[e2e] {name} must be a number >= 0, got {getattr(self, name)!r}")
         for name in ("loss_cap", "robust_threshold"):
@@ -109,7 +123,7 @@ class E2EConfig:
                 raise ValueError(f"[e2e] {name} must be a positive number, got {getattr(self, name)!r}")
         if not (_number(self.init_conf_threshold) and 0 <= self.init_conf_threshold <= 1):
             raise ValueError(f"[e2e] init_conf_threshold is a probability in [0, 1], got {self.init_conf_threshold!r}")
-        for name, least in (("min_cells", 1), ("num_points", 1), ("max_iters", 1)):
+        for name, least in (("min_cells", 1), ("num_points", 1), ("max_iters", 1), ("kl_samples", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"[e2e] {name} must be an int >= {least}, got {value!r}")
@@ -123,6 +137,8 @@ class E2EConfig:
             raise ValueError(f"[e2e] pose_loss must be 'add' or 'reprojection', got {self.pose_loss!r}")
         if self.robust_kernel not in KERNELS:
             raise ValueError(f"[e2e] robust_kernel must be one of {KERNELS}, got {self.robust_kernel!r}")
+        if self.kl_method not in KL_METHODS:
+            raise ValueError(f"[e2e] kl_method must be one of {KL_METHODS}, got {self.kl_method!r}")
 
     @property
     def robust(self) -> RobustKernel | None:
@@ -170,11 +186,23 @@ class PoseTerm:
         objects: the network's objects, class ``k`` = ``objects[k - 1]``.
         input_size: network input ``(W, H)``; keypoints are in its pixels.
         config: the ``[e2e]`` settings.
+        canonical_symmetric: the keypoints follow the canonical poses of symmetric objects
+            (recipe ``[data]``): ``L_kl`` is taken at those.
+        seed: of the Monte-Carlo draws of ``L_kl``.
     """
 
-    def __init__(self, objects: list[ObjectModel], input_size: tuple[int, int], config: E2EConfig):
+    def __init__(
+        self,
+        objects: list[ObjectModel],
+        input_size: tuple[int, int],
+        config: E2EConfig,
+        canonical_symmetric: bool = False,
+        seed: int = 0,
+    ):
         self.input_size = input_size
         self.config = config
+        self.symmetries = [o.symmetry if canonical_symmetric else None for o in objects]
+        self.generator = torch.Generator().manual_seed(seed)
         self.keypoints = [torch.from_numpy(o.keypoints) for o in objects]
         rng = np.random.default_rng(0)
         count = min(config.num_points, *(len(o.points) for o in objects))
@@ -184,8 +212,8 @@ class PoseTerm:
         self.symmetric = torch.tensor([o.symmetric for o in objects])
 
     def __call__(self, output: SegPoseOutput, batch: TrainingBatch) -> dict[str, torch.Tensor]:
-        """``{"loss_pose": L_pose, "pose_used": instances used, "pose_seen": instances seen,
-        "pose_capped": used instances at the loss cap}`` (a capped instance gives no gradient).
+        """``{"loss_pose": L_pose, "loss_kl": L_kl, "pose_used": instances used, "pose_seen": instances
+        seen, "pose_capped": used instances at the loss cap}`` (a capped instance gives no gradient).
 
         The device is waited for a fixed number of times per batch, not per instance: the
         instances' cells come from one ``nonzero`` over the batch's instance maps, and the
@@ -214,6 +242,7 @@ class PoseTerm:
         if not instances:
             return {
                 "loss_pose": zero,
+                "loss_kl": zero,
                 "pose_used": torch.tensor(0.0),
                 "pose_seen": torch.tensor(float(seen)),
                 "pose_capped": torch.tensor(0.0),
@@ -222,14 +251,11 @@ class PoseTerm:
         b_idx = torch.tensor([b for b, _, _ in truths], device=device)
         j_idx = torch.tensor([j for _, j, _ in truths], device=device)
         K = batch.K[b_idx]
-        result = refine_poses(
-            instances,
-            [self.keypoints[k - 1] for _, _, k in truths],
-            torch.from_numpy(np.stack([s.R for s in starts])),
-            torch.from_numpy(np.stack([s.t for s in starts])),
-            K,
-            max_iters=self.config.max_iters,
-            robust=self.config.robust,
+        x3d, x2d, weight = candidate_problem(instances, [self.keypoints[k - 1] for _, _, k in truths])
+        R0, t0 = (torch.from_numpy(np.stack(v)).to(x3d) for v in ([s.R for s in starts], [s.t for s in starts]))
+        K64 = K.to(x3d)
+        result = weighted_pnp(
+            x3d, x2d, weight, K64, R0, t0, max_iters=self.config.max_iters, robust=self.config.robust
         )
         classes = torch.tensor([k - 1 for _, _, k in truths])
         truth = (batch.inst_R[b_idx, j_idx].to(result.R), batch.inst_t[b_idx, j_idx].to(result.R))
@@ -243,12 +269,39 @@ class PoseTerm:
         used = result.converged
         mean = torch.where(used, losses, 0.0).sum() / used.sum().clamp_min(1)
         capped = (used & (losses.detach() >= self.config.loss_cap)).sum().float()
+        kl = zero
+        if self.config.kl_weight > 0:
+            kl = self._kl(x3d, x2d, weight, K64, truth, classes, result).to(zero.dtype) + zero
         return {
             "loss_pose": mean.to(output.kp_offsets.dtype) + zero,
+            "loss_kl": kl,
             "pose_used": used.sum().float(),
             "pose_seen": torch.tensor(float(seen)),
             "pose_capped": capped,
         }
+
+    def _kl(self, x3d, x2d, weight, K, truth, classes, result) -> torch.Tensor:
+        """Mean ``L_kl`` over the converged instances with a valid loss (0 if none)."""
+        R_true, t_true = canonical_poses(
+            truth[0].detach().cpu().numpy(), truth[1].detach().cpu().numpy(), [self.symmetries[c] for c in classes]
+        )
+        R_true, t_true = (torch.from_numpy(v).to(x3d) for v in (R_true, t_true))
+        kl = pose_kl_loss(
+            x3d,
+            x2d,
+            weight,
+            K,
+            R_true,
+            t_true,
+            result.R,
+            result.t,
+            robust=self.config.robust,
+            method=self.config.kl_method,
+            samples=self.config.kl_samples,
+            generator=self.generator,
+        )
+        used = result.converged & kl.valid
+        return torch.where(used, kl.loss, 0.0).sum() / used.sum().clamp_min(1)
 
 
 def finetune(
@@ -278,7 +331,7 @@ def finetune(
     class_weights = base.class_weights
     if class_weights is None:
         raise ValueError(f"{checkpoint} stores no class weights: is it a baseline training checkpoint?")
-    samples = BopDataset(data_root, recipe.data.split)
+    samples = training_split(recipe, data_root)
     objects = match_objects(base.objects, samples.objects, recipe.data.symmetric_ids)
     dataset = TrainingSet(samples, objects, recipe)
 
@@ -286,7 +339,7 @@ def finetune(
     model: SegPoseNet = prepare_model(network.to(dev), recipe.optim)
     weights = torch.tensor(class_weights, dtype=torch.float32, device=dev)
     criterion = paper_loss(recipe, weights)
-    pose_term = PoseTerm(objects, recipe.data.input_size, config)
+    pose_term = PoseTerm(objects, recipe.data.input_size, config, recipe.data.canonical_symmetric, recipe.seed)
 
     def step(batch: TrainingBatch) -> dict[str, torch.Tensor]:
         batch = batch.to(dev)
@@ -298,6 +351,7 @@ def finetune(
             + recipe.loss.beta * terms.pos
             + recipe.loss.gamma * terms.conf
             + config.pose_weight * pose["loss_pose"]
+            + config.kl_weight * pose["loss_kl"]
         )
         return {"loss": total, "loss_seg": terms.seg, "loss_pos": terms.pos, "loss_conf": terms.conf, **pose}
 

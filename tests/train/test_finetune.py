@@ -26,8 +26,16 @@ def _regression_weight(model: SegPoseNet) -> torch.Tensor:
     return next(p for name, p in model.reg_stream.out.named_parameters() if name.endswith("weight"))
 
 
-@pytest.mark.parametrize("kind", ["add", "reprojection"])
-def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(tiny_batch, kind):
+@pytest.mark.parametrize(
+    "kind, extra",
+    [
+        ("add", {}),
+        ("reprojection", {}),
+        ("add", {"robust_kernel": "cauchy", "kl_weight": 1e-3, "kl_method": "laplace"}),
+    ],
+    ids=["add", "reprojection", "add-cauchy-kl"],
+)
+def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(tiny_batch, kind, extra):
     objects, batch = tiny_batch
     torch.manual_seed(0)
     model = SegPoseNet(len(objects), backbone="tiny")
@@ -40,14 +48,19 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
         opt.step()
 
     cap = 1.0 if kind == "add" else 10.0
-    term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=cap))
+    config = E2EConfig(min_cells=2, pose_loss=kind, loss_cap=cap, **extra)
+    term = PoseTerm(objects, (128, 96), config)
     opt = torch.optim.SGD(model.parameters(), lr=1e-4 if kind == "add" else 5e-4)
     losses = []
     for step in range(8):
         opt.zero_grad()
         pose = term(model(batch.images), batch)
         assert pose["pose_used"] >= 2, pose
-        pose["loss_pose"].backward()
+        assert (pose["loss_kl"] != 0) == (config.kl_weight > 0) and torch.isfinite(pose["loss_kl"])
+        if step == 0 and config.kl_weight > 0:  # the KL term alone reaches both outputs too
+            (kl_grad,) = torch.autograd.grad(pose["loss_kl"], _regression_weight(model), retain_graph=True)
+            assert kl_grad[: model.num_keypoints].abs().sum() > 0 and kl_grad[model.num_keypoints :].abs().sum() > 0
+        (pose["loss_pose"] + config.kl_weight * pose["loss_kl"]).backward()
         if step == 0:
             grad = _regression_weight(model).grad  # (3N, C, 1, 1): N confidences, N x, N y
             n = model.num_keypoints
@@ -73,6 +86,27 @@ def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):
         load_e2e_recipe(bad)
     bad.write_text("e2e = 3\n")
     with pytest.raises(ValueError, match=r"\[e2e\] must be a table"):
+        load_e2e_recipe(bad)
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("init_conf_threshold", 2),
+        ("init_strategy", "NF"),
+        ("robust_kernel", "tukey"),
+        ("robust_threshold", 0),
+        ("kl_method", "exact"),
+        ("kl_weight", -1.0),
+        ("max_iters", 0),
+        ("pose_loss", "l1"),
+        ("loss_cap", "big"),
+    ],
+)
+def test_e2e_settings_out_of_range_are_refused_on_load_naming_the_key(tmp_path, key, value):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((RECIPES_DIR / "demo.toml").read_text() + f"\n[e2e]\n{key} = {value!r}\n".replace("'", '"'))
+    with pytest.raises(ValueError, match=rf"bad.toml.*\[e2e\] {key}"):
         load_e2e_recipe(bad)
 
 
