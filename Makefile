@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install theseus demo demo-network compare test bench gpu-check clean
+.PHONY: install theseus demo demo-network compare compare-network test bench gpu-check clean
 
 install: $(STAMP)
 
@@ -45,12 +45,25 @@ demo-network: $(STAMP)
 	$(BIN)/segpose export $(DEMO_NET_OUT)/train/checkpoint.pt $(DEMO_NET_OUT)/demo.pt
 
 # Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md,
-# at the authors' keypoint-confidence threshold (COMPARE_CONF=0 relaxes it).
+# at the authors' keypoint-confidence threshold (COMPARE_CONF=0 relaxes it). With the shipped
+# fine-tuned network (FINETUNED) it is evaluated as it is (minutes); without it, `segpose compare`
+# fine-tunes with train/recipes/e2e_demo.toml first (hours on a CPU: make compare-network).
 COMPARE_CONF ?= 0.5
+FINETUNED ?= train/pretrained/demo_e2e.pt
 
 compare: $(STAMP)
 	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data \
-		--out $(DEMO_OUT)/compare --conf-threshold $(COMPARE_CONF)
+		--out $(DEMO_OUT)/compare --conf-threshold $(COMPARE_CONF) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
+
+# Reproduces train/pretrained/demo_e2e.pt: the demo checkpoint fine-tuned end to end with
+# train/recipes/e2e_demo.toml (60,000 samples; resumable: re-run the same command).
+COMPARE_NET_OUT ?= compare_network
+
+compare-network: $(STAMP)
+	test -f $(DEMO_OUT)/train/checkpoint.pt || $(MAKE) demo
+	$(BIN)/segpose --threads 1 finetune $(DEMO_OUT)/train/checkpoint.pt e2e_demo --data $(DEMO_OUT)/data \
+		--out $(COMPARE_NET_OUT) --resume
+	$(BIN)/segpose export $(COMPARE_NET_OUT)/checkpoint.pt $(COMPARE_NET_OUT)/demo_e2e.pt
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

@@ -237,6 +237,30 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     assert float(log["pose_capped"]) == float(log["pose_used"]) > 0
     assert "| epoch | loss_pose | pose_seen | pose_used | pose_capped |" in text
     assert 'name = "e2e_tiny"' in text
+    assert (
+        "| baseline | B-10 |" in text
+        and "| model | strategy | REP-5px | ADD-0.1d | gained | lost | McNemar p |" in text
+    )
+    reference = next(line for line in text.splitlines() if line.startswith("| baseline | B-10 |"))
+    assert reference.split("|")[5:8] == [" 0 ", " 0 ", " 1.0 "]  # B-10 against itself
+    # a given fine-tuned checkpoint is evaluated as it is: no second fine-tuning, its own log
+    shipped = tmp_path / "cmp" / "finetune" / "checkpoint.pt"
+    again = tmp_path / "again.md"
+    args = ["compare", "--baseline", str(trained), "--finetuned", str(shipped), "--data", str(tiny_root)]
+    args += ["--split", "train", "--out", str(tmp_path / "cmp2"), "--results", str(again), "--conf-threshold", "0"]
+    assert main(args) == 0
+    assert not (tmp_path / "cmp2" / "finetune").exists()
+    rerun = again.read_text()
+    assert f"fine-tuned checkpoint `{shipped}`" in rerun and "| fine-tuned | wpnp |" in rerun
+    assert table_rows(rerun) == table_rows(text)
+
+
+def table_rows(text: str) -> list[str]:
+    """The rows of the first Markdown table of ``text`` without the timing column."""
+    lines = [
+        line for line in text.splitlines() if line.startswith("| baseline |") or line.startswith("| fine-tuned |")
+    ]
+    return ["|".join(cell for k, cell in enumerate(line.split("|")) if k != 8) for line in lines[:4]]
 
 
 def test_counts_are_worded_in_the_right_number():
