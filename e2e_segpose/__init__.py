@@ -50,23 +50,75 @@ Conventions, shared by every module:
 - keypoints are regressed in units of ``[0, 10]`` over the input width and height.
 
 The top-level folders ``layers/`` and ``train/`` are installed as ``e2e_segpose.layers`` and
-``e2e_segpose.train``. When the package is imported from a source checkout (for instance by
-``python -m pytest`` from the repository root), those folders are not inside this package
-directory, so the repository root is appended to ``__path__`` to make them importable.
+``e2e_segpose.train`` (``[tool.setuptools.package-dir]`` in ``pyproject.toml``). When the package
+is imported from a source checkout (``python -m pytest`` from the repository root, or the editable
+install), those folders are not inside this package directory: a finder at the front of
+``sys.meta_path`` then resolves exactly these two names to them, each a package whose search path
+is its folder alone, and nothing else of the repository is importable as ``e2e_segpose.<folder>``.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.util
+import sys
+from collections.abc import Sequence
+from importlib.machinery import ModuleSpec
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-_package_dir = Path(__file__).resolve().parent
-_repo_root = _package_dir.parent
-if not (_package_dir / "layers").is_dir() and (_repo_root / "layers" / "__init__.py").is_file():
-    __path__.append(str(_repo_root))  # type: ignore[name-defined]  # noqa: F821
+_TOP_LEVEL_PACKAGES = ("layers", "train")
+"""The top-level folders installed as subpackages of ``e2e_segpose`` (``[tool.setuptools.package-dir]``)."""
+
+
+class _TopLevelFolderFinder(importlib.abc.MetaPathFinder):
+    """Finds ``e2e_segpose.layers`` and ``e2e_segpose.train`` in the top-level folders of a source checkout.
+
+    Each is found as a package whose ``submodule_search_locations`` is its folder alone, so its
+    modules (``e2e_segpose.layers.pnp``...) are found there by the ordinary path finder; every other
+    name is left to the other finders.
+    """
+
+    def __init__(self, folders: dict[str, Path]) -> None:
+        self.folders = folders
+        """Full module name -> the folder holding its ``__init__.py``."""
+
+    def find_spec(
+        self, fullname: str, path: Sequence[str] | None = None, target: ModuleType | None = None
+    ) -> ModuleSpec | None:
+        """The spec of one of the aliased packages; ``None`` for any other name."""
+        folder = self.folders.get(fullname)
+        if folder is None:
+            return None
+        return importlib.util.spec_from_file_location(
+            fullname, folder / "__init__.py", submodule_search_locations=[str(folder)]
+        )
+
+
+def _alias_top_level_folders() -> None:
+    """From a source checkout, put a :class:`_TopLevelFolderFinder` for ``layers/`` and ``train/`` first.
+
+    Installed from a wheel the folders are inside this package and nothing is done. The finder
+    goes before the others (an editable install's included), so that the package and its two
+    aliased folders always come from the same tree.
+    """
+    package_dir = Path(__file__).resolve().parent
+    repo_root = package_dir.parent
+    if any((package_dir / name).is_dir() for name in _TOP_LEVEL_PACKAGES):
+        return
+    folders = {f"{__name__}.{name}": repo_root / name for name in _TOP_LEVEL_PACKAGES}
+    if not all((folder / "__init__.py").is_file() for folder in folders.values()):
+        return
+    # a reload of this module replaces the finder its previous import installed
+    sys.meta_path[:] = [f for f in sys.meta_path if type(f).__module__ != __name__]
+    sys.meta_path.insert(0, _TopLevelFolderFinder(folders))
+
+
+_alias_top_level_folders()
 
 _EXPORTS = {
     "Predictor": "e2e_segpose.predict",
