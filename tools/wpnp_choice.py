@@ -9,7 +9,7 @@ start), and the paired comparison with ``B-10`` (instances gained and lost by AD
 p). Use a split of its own, not the one the result is reported on::
 
     segpose synth --out runs/choice --n 100 --heldout --rotations upright --width 320 --height 240 --seed 2718
-    OMP_NUM_THREADS=1 python tools/wpnp_choice.py train/pretrained/demo.pt --data runs/choice --out runs/wpnp_choice
+    OMP_NUM_THREADS=1 python tools/wpnp_choice.py train/pretrained/demo.pt --data runs/choice --out docs/figures
 
 The timings share one process and one pass over the images, but ``wpnp``'s ratio to ``B-10`` is
 measured by ``tests/benchmarks/test_bench_wpnp.py``. A developer tool: it is not installed with
@@ -32,22 +32,13 @@ from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
 from e2e_segpose.trained import load_trained
 
-GRID = [
-    ("l2", 1.0, False, 0.0, 0, 1.0),
-    ("l2", 1.0, False, 0.0, 20, 1.0),
-    ("cauchy", 2.0, False, 0.0, 0, 1.0),
-    ("cauchy", 1.0, False, 0.0, 20, 1.0),
-    ("cauchy", 2.0, False, 0.0, 20, 1.0),
-    ("cauchy", 2.0, False, 0.0, 10, 1.0),
-    ("cauchy", 2.0, False, 0.0, 40, 1.0),
-    ("cauchy", 2.0, False, 0.0, 20, 2.0),
-    ("cauchy", 2.0, False, 0.0, 20, 4.0),
-    ("cauchy", 2.0, False, 0.0, 0, 4.0),
-    ("cauchy", 2.0, False, 0.0, 0, 8.0),
-    ("cauchy", 0.06, True, 0.0, 20, 1.0),
-    ("cauchy", 0.06, True, 0.0, 20, 4.0),
-    ("huber", 2.0, False, 0.0, 20, 4.0),
-]
+GRID = (
+    [("l2", 1.0, False, 0.0, 0, 1.0)]
+    + [(kind, threshold, False, 0.0, 0, 1.0) for kind in ("huber", "cauchy") for threshold in (1.0, 2.0, 3.0, 5.0)]
+    + [("cauchy", relative, True, 0.0, 0, 1.0) for relative in (0.03, 0.06, 0.12)]
+    + [("cauchy", 2.0, False, floor, 0, 1.0) for floor in (0.3, 0.5)]
+    + [("cauchy", 2.0, False, 0.0, 20, 1.0), ("cauchy", 2.0, False, 0.0, 0, 4.0)]
+)
 """``(wpnp_kernel, wpnp_threshold, wpnp_adaptive, wpnp_min_confidence, wpnp_top, wpnp_weight_power)`` per row."""
 
 
