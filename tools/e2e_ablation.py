@@ -1,0 +1,146 @@
+"""The end-to-end ablation table: a baseline and fine-tuned checkpoints, B-10 and wpnp, paired against B-10.
+
+Scores the baseline checkpoint with ``B-10``, ``wpnp`` under least squares (``wpnp_kernel="l2"``)
+and ``wpnp`` with its default robust kernel, and every fine-tuned checkpoint given with
+``--run LABEL=CHECKPOINT`` (repeat a label for the seeds of one recipe) with ``B-10`` and
+``wpnp``, all on one held-out split at the authors' thresholds. Each row: REP-5px, ADD-0.1d,
+posed instances, the median estimated-over-true depth, and the instances gained and lost by
+ADD-0.1d against the baseline's ``B-10`` on the same ground-truth instances, with McNemar's
+exact p. Writes ``OUT/e2e_ablation.csv`` and ``.md``; with ``--results FILE`` the table also
+replaces the block between ``<!-- ablation:begin -->`` and ``<!-- ablation:end -->`` of that file
+(appended when it has none), so ``segpose compare``'s report and the ablation share
+``docs/results.md``::
+
+    OMP_NUM_THREADS=1 python tools/e2e_ablation.py --baseline demo_out/train/checkpoint.pt \\
+        --data demo_out/data --run "today's recipe=runs/ft_short_l2/checkpoint.pt" \\
+        --run "+ robust solver=runs/ft_short_cauchy/checkpoint.pt" --out runs/ablation --results docs/results.md
+
+A developer tool: it is not installed with the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import shlex
+import sys
+from pathlib import Path
+
+from e2e_segpose.data.bop_dataset import BopDataset
+from e2e_segpose.data.checks import SizeCheckedSamples
+from e2e_segpose.evaluate import StrategyResults, evaluate
+from e2e_segpose.fusion.types import FusionConfig
+from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
+from e2e_segpose.model import load_checkpoint
+from e2e_segpose.trained import load_trained
+
+BEGIN, END = "<!-- ablation:begin -->", "<!-- ablation:end -->"
+
+
+def _scored(checkpoint: str, dataset: BopDataset, configs: list[FusionConfig], batch_size: int) -> list[dict]:
+    """``{strategy: StrategyResults}`` per config for ``checkpoint`` on ``dataset`` (B-10 and wpnp)."""
+    trained = load_trained(checkpoint, dataset.objects, device="cpu")
+    evaluations = evaluate(
+        trained.network,
+        SizeCheckedSamples(dataset, trained.recipe.data.image_size),
+        trained.objects,
+        input_size=trained.recipe.data.input_size,
+        strategies=["B-10", "wpnp"],
+        configs=configs,
+        canonical_symmetric=trained.recipe.data.canonical_symmetric,
+        batch_size=batch_size,
+    )
+    return [evaluation.strategies for evaluation in evaluations]
+
+
+def _row(label: str, strategy: str, scores: StrategyResults, reference: StrategyResults, training: str) -> dict:
+    average = results_table(scores.results).average
+    paired = paired_comparison(reference.results, scores.results)
+    return {
+        "model": label,
+        "strategy": strategy,
+        "fine-tuning": training,
+        "REP-5px": round(average.rep_5px, 2),
+        "ADD-0.1d": round(average.add_01d, 2),
+        "posed": average.detected,
+        "depth est/gt": round(median_depth_ratio(scores.results) or 0.0, 3),
+        "gained": paired.gained,
+        "lost": paired.lost,
+        "McNemar p": round(paired.p_value, 4),
+    }
+
+
+def _training(checkpoint: str) -> str:
+    """The fine-tuning recipe's name and the epochs its history holds."""
+    ckpt = load_checkpoint(checkpoint)
+    return f"{ckpt.recipe.name}, {len(ckpt.history)} epochs"
+
+
+def _with_block(text: str, block: str) -> str:
+    """``text`` with its ablation block replaced by ``block`` (appended when it has none)."""
+    wrapped = f"{BEGIN}\n{block.strip()}\n{END}\n"
+    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END) + r"\n?", re.S)
+    return pattern.sub(lambda _: wrapped, text) if pattern.search(text) else text.rstrip() + "\n\n" + wrapped
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--baseline", required=True, help="baseline checkpoint")
+    parser.add_argument("--data", required=True, help="BOP dataset root")
+    parser.add_argument("--split", default="test", help="held-out split (default test)")
+    parser.add_argument(
+        "--run", action="append", default=[], metavar="LABEL=CHECKPOINT", help="a fine-tuned checkpoint"
+    )
+    parser.add_argument("--out", required=True, help="folder for e2e_ablation.csv / .md")
+    parser.add_argument("--results", default=None, help="Markdown file whose ablation block to replace")
+    parser.add_argument("--batch-size", type=int, default=8, help="images per network pass (default 8)")
+    args = parser.parse_args()
+    runs = []
+    for item in args.run:
+        label, sep, path = item.partition("=")
+        if not sep or not Path(path).is_file():
+            parser.error(f"--run {item!r}: expected LABEL=CHECKPOINT with an existing checkpoint")
+        runs.append((label, path))
+
+    dataset = BopDataset(args.data, args.split)
+    least_squares, robust = FusionConfig(wpnp_kernel="l2"), FusionConfig()
+    plain, refined = _scored(args.baseline, dataset, [least_squares, robust], args.batch_size)
+    reference = plain["B-10"]
+    rows = [
+        _row("baseline", "B-10", reference, reference, "-"),
+        _row("baseline", "wpnp (least squares)", plain["wpnp"], reference, "-"),
+        _row(
+            "baseline", f"wpnp ({robust.wpnp_kernel}, {robust.wpnp_threshold:g} px)", refined["wpnp"], reference, "-"
+        ),
+    ]
+    for label, path in runs:
+        [scores] = _scored(path, dataset, [robust], args.batch_size)
+        training = _training(path)
+        rows += [_row(label, name, scores[name], reference, training) for name in ("B-10", "wpnp")]
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "e2e_ablation.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    command = "python tools/e2e_ablation.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    block = (
+        "## Ablation\n\n"
+        f"Held-out split `{args.split}` of `{args.data}` ({len(dataset)} images), authors' thresholds; baseline "
+        f"`{args.baseline}`. REP-5px and ADD-0.1d in %, averaged over objects; gained / lost: instances right by "
+        "ADD-0.1d in this row and wrong with the baseline's B-10, and the reverse, with McNemar's exact p; "
+        "wpnp of the fine-tuned rows with the default robust kernel.\n\n"
+        + markdown_table(list(rows[0]), [list(row.values()) for row in rows])
+        + f"\nProduced by:\n\n```bash\n{command}\n```\n"
+    )
+    (out / "e2e_ablation.md").write_text(block)
+    if args.results is not None:
+        results = Path(args.results)
+        results.write_text(_with_block(results.read_text() if results.exists() else "", block))
+    print(block)
+
+
+if __name__ == "__main__":
+    main()
