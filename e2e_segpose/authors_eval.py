@@ -12,28 +12,27 @@ metrics for the paper's symmetric objects, keypoint diagnostics). On the first i
 runs the :class:`~e2e_segpose.self_check.SelfCheck` on the candidates the fusion selected, and
 stops there when the check fails; every image's poses become BOP'19 rows
 (:mod:`e2e_segpose.bop_results`) timed from the network's start to the end of its fusion.
-:func:`write_paper_table` sets the per-object results beside the paper's (Tables 1 and 3).
+:func:`e2e_segpose.reports.authors_report.write_paper_table` sets the per-object results beside
+the paper's (Tables 1 and 3).
 """
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
-from e2e_segpose.authors_data import AUTHORS_INPUT_SIZE, AuthorsDataset
+from e2e_segpose.authors_data import AUTHORS_INPUT_SIZE
 from e2e_segpose.bop_results import BopResult
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.evaluate import Evaluation, evaluate
 from e2e_segpose.fusion.types import Correspondences
-from e2e_segpose.metrics import ResultsTable, markdown_table, results_table
+from e2e_segpose.metrics import ResultsTable, results_table
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.self_check import DEFAULT_SELF_CHECK_PX, SelfCheck
 
-__all__ = ["AUTHORS_STRATEGY", "AuthorsRun", "SelfCheckFailed", "evaluate_authors", "write_paper_table"]
+__all__ = ["AUTHORS_STRATEGY", "AuthorsRun", "SelfCheckFailed", "evaluate_authors"]
 
 AUTHORS_STRATEGY = "B-10"
 """The authors' fusion (their ``test.py``: ``bestCnt=10``), with one instance per class."""
@@ -44,7 +43,7 @@ class AuthorsRun:
     """What :func:`evaluate_authors` measured.
 
     Attributes:
-        evaluation: per-instance errors, timings and keypoint diagnostics (``evaluate.write_report``
+        evaluation: per-instance errors, timings and keypoint diagnostics (``reports.tables.write_report``
             writes them).
         self_check: the check over the first images.
         bop_rows: every estimate as a BOP'19 row (``bop_results.write_bop_results``).
@@ -133,39 +132,3 @@ def evaluate_authors(
     )
     rows = evaluation.bop_rows[AUTHORS_STRATEGY]
     return AuthorsRun(evaluation, check, rows)
-
-
-def write_paper_table(table: ResultsTable, spec: AuthorsDataset, out_dir: str | Path) -> list[Path]:
-    """Write ``table`` beside the paper's figures as ``paper_table.csv`` and ``paper_table.md``.
-
-    Columns: object, obj_id, instances, REP-5px and the paper's, ADD-0.1d and the paper's (%);
-    rows in class order, then the average over objects; symmetric objects starred in the Markdown.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ours = {row.obj_id: row for row in table.rows}
-    rows: list[list[object]] = []
-    for k, obj_id in enumerate(spec.obj_ids):
-        row = ours.get(obj_id)  # None: the split has no instance of the object
-        instances, rep, add = ("", "", "") if row is None else (row.instances, row.rep_5px, row.add_01d)
-        rows.append([spec.class_names[k], obj_id, instances, rep, spec.paper_rep_5px[k], add, spec.paper_add_01d[k]])
-    average = table.average
-    paper_rep, paper_add = spec.paper_average
-    rows.append(["Average", "", average.instances, average.rep_5px, paper_rep, average.add_01d, paper_add])
-    header = ["object", "obj_id", "instances", "REP-5px", "paper REP-5px", "ADD-0.1d", "paper ADD-0.1d"]
-    csv_path, md_path = out / "paper_table.csv", out / "paper_table.md"
-    with csv_path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        writer.writerows([[f"{v:.4f}" if isinstance(v, float) else v for v in row] for row in rows])
-    shown = [
-        [f"{row[0]}*" if row[1] in spec.symmetric_ids else row[0]]
-        + [f"{v:.1f}" if isinstance(v, float) else v for v in row[1:]]
-        for row in rows
-    ]
-    title = (
-        f"{spec.title} (BOP {spec.bop_name}): the authors' weights on {table.average.instances} instances here, "
-        f"beside the paper's figures on its {spec.test_images} test images (%)\n\n"
-    )
-    md_path.write_text(title + markdown_table(header, shown, align="lrrrrrr"))
-    return [csv_path, md_path]

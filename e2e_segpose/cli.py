@@ -85,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     prog, args = "segpose", None
     with _sigterm_as_interrupt():
         try:
+            argv = sys.argv[1:] if argv is None else list(argv)
             args = parser.parse_args(argv)
+            args.command_line = ["segpose", *argv]  # what a report says produced it
             if not hasattr(args, "func"):
                 parser.print_help()
                 return 2

@@ -13,39 +13,29 @@ errors are measured in the original image (its camera ``K``).
 
 With ``bop_rows=True`` every image's poses are also kept as BOP'19 rows per strategy
 (:mod:`e2e_segpose.bop_results`), timed as the network's time on the image plus the instance
-detection plus that strategy's own time; :func:`write_bop_files` writes them, one file per strategy.
+detection plus that strategy's own time. The reports that write an evaluation's tables, timings
+and BOP'19 files are :mod:`e2e_segpose.reports`.
 """
 
 from __future__ import annotations
 
 import copy
-import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from e2e_segpose.bop_results import BopResult, image_results, with_method_suffix, write_bop_results
+from e2e_segpose.bop_results import BopResult, image_results
 from e2e_segpose.data.resize import resize_sample
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.data.targets import GridTargets, make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
-from e2e_segpose.diagnostics import KeypointDiagnostics, write_keypoint_table
+from e2e_segpose.diagnostics import KeypointDiagnostics
 from e2e_segpose.estimate import Estimates, Inference, infer, score
-from e2e_segpose.files import atomic_write_bytes, atomic_write_csv, atomic_write_path
 from e2e_segpose.fusion.types import Correspondences, FusionConfig, PoseEstimate, parse_strategy
-from e2e_segpose.metrics import (
-    InstanceResult,
-    evaluate_instance,
-    markdown_table,
-    median_depth_ratio,
-    results_table,
-    write_table_csv,
-    write_table_markdown,
-)
+from e2e_segpose.metrics import InstanceResult, evaluate_instance
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.symmetry import canonical_poses
@@ -56,8 +46,6 @@ __all__ = [
     "evaluate",
     "oracle_truth",
     "match_estimates",
-    "write_report",
-    "write_bop_files",
     "DEFAULT_STRATEGIES",
     "ImageHook",
 ]
@@ -287,80 +275,3 @@ def evaluate(
             "do the dataset's objects match the network's (is --data the right dataset)?"
         )
     return evaluations
-
-
-def _slug(strategy: str) -> str:
-    """``B-10`` -> ``B10``: a strategy's name in file names."""
-    return strategy.replace("-", "")
-
-
-def write_bop_files(evaluation: Evaluation, path: str | Path) -> list[Path]:
-    """Write the BOP'19 rows of ``evaluation`` (gathered with ``evaluate(..., bop_rows=True)``), one
-    file per strategy, as the BOP toolkit scores one method per file: ``path`` itself
-    (``DIR/METHOD_DATASET-SPLIT.csv``) for a single strategy; for several, the strategy's name
-    without ``-`` appended to ``METHOD`` (``DIR/METHOD-B10_DATASET-SPLIT.csv``). Returns the paths.
-
-    Raises:
-        ValueError: no rows were gathered, or ``path`` is not named ``METHOD_DATASET-SPLIT.csv``
-            with a BOP method name.
-    """
-    if evaluation.bop_rows is None:
-        raise ValueError("evaluation holds no BOP rows: evaluate with bop_rows=True")
-    several = len(evaluation.bop_rows) > 1
-    paths = {name: with_method_suffix(path, _slug(name)) if several else Path(path) for name in evaluation.bop_rows}
-    for name, rows in evaluation.bop_rows.items():
-        write_bop_results(paths[name], rows)
-    return list(paths.values())
-
-
-def _rounded_or_blank(value: float | None) -> float | str:
-    return "" if value is None else round(value, 3)
-
-
-def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, object]:
-    """Write the tables and timings of ``evaluation`` to ``out_dir``; returns the summary.
-
-    Files: ``table_<strategy>.csv`` / ``.md`` (per-object, as the paper's Tables 1 and 4),
-    ``summary.csv`` / ``summary.md`` (one row per strategy: average REP-5px, ADD-0.1d, fusion ms
-    per object (the strategy's selection and PnP), instances, detected instances and the median
-    estimated-over-true depth), ``timings.json`` (network ms per image, instance detection ms per
-    image and per object, each strategy's fusion ms per object) and
-    ``keypoints.csv`` / ``.md`` (per-object keypoint errors and confidences, see
-    :mod:`e2e_segpose.diagnostics`).
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    names = {o.obj_id: o.name for o in evaluation.objects}
-    rows = []
-    for name, scores in evaluation.strategies.items():
-        table = results_table(scores.results, names)
-        slug = _slug(name)
-        for suffix, write in (("csv", write_table_csv), ("md", write_table_markdown)):
-            atomic_write_path(out / f"table_{slug}.{suffix}", lambda tmp, write=write, table=table: write(table, tmp))
-        rows.append(
-            {
-                "strategy": name,
-                "REP-5px": round(table.average.rep_5px, 2),
-                "ADD-0.1d": round(table.average.add_01d, 2),
-                "fusion ms/object": round(scores.fusion_ms_per_object, 2),
-                "instances": table.average.instances,
-                "detected": table.average.detected,
-                "depth est/gt": _rounded_or_blank(median_depth_ratio(scores.results)),
-            }
-        )
-    atomic_write_csv(out / "summary.csv", rows)
-    atomic_write_bytes(out / "summary.md", markdown_table(list(rows[0]), [list(r.values()) for r in rows]).encode())
-    timings = {
-        "images": evaluation.images,
-        "network_ms_per_image_mean": float(np.mean(evaluation.network_ms)),
-        "network_ms_per_image_median": float(np.median(evaluation.network_ms)),
-        "detection_ms_per_image": 1000.0 * evaluation.detection_seconds / evaluation.images,
-        "detection_ms_per_object": round(evaluation.detection_ms_per_object, 2),
-        "fusion_ms_per_object": {row["strategy"]: row["fusion ms/object"] for row in rows},
-        "images_without_keypoint_targets": evaluation.keypoints.skipped if evaluation.keypoints is not None else 0,
-    }
-    atomic_write_bytes(out / "timings.json", json.dumps(timings, indent=2).encode("utf-8"))
-    keypoints = evaluation.keypoints.rows() if evaluation.keypoints is not None else []
-    if keypoints:
-        write_keypoint_table(keypoints, out)
-    return {"strategies": rows, "timings": timings, "keypoints": keypoints}

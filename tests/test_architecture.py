@@ -20,6 +20,7 @@ LEVELS = [
     {"estimate"},
     {"evaluate", "predict"},
     {"authors_eval"},
+    {"reports"},
     {"train"},
     {"commands"},
     {"cli"},

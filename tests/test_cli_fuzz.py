@@ -31,11 +31,22 @@ def paths(tmp_path, monkeypatch):
     import e2e_segpose.data.bop_dataset
     import e2e_segpose.data.synth
     import e2e_segpose.model.checkpoint
+    import e2e_segpose.reports.authors_report
+    import e2e_segpose.reports.checkpoint_eval
+    import e2e_segpose.reports.comparison
+    import e2e_segpose.reports.demo_report
     import e2e_segpose.train.baseline
     import e2e_segpose.train.finetune
 
     monkeypatch.setattr(e2e_segpose.model.checkpoint, "read_weights_only", _refuse)
-    monkeypatch.setattr(e2e_segpose.data.bop_dataset, "BopDataset", _refuse)
+    for module in (
+        e2e_segpose.data.bop_dataset,
+        e2e_segpose.reports.checkpoint_eval,
+        e2e_segpose.reports.comparison,
+        e2e_segpose.reports.demo_report,
+        e2e_segpose.reports.authors_report,
+    ):
+        monkeypatch.setattr(module, "BopDataset", _refuse)
     monkeypatch.setattr(e2e_segpose.data.synth, "generate_split", _refuse)
     monkeypatch.setattr(e2e_segpose.train.baseline, "train_baseline", _refuse)
     monkeypatch.setattr(e2e_segpose.train.finetune, "finetune", _refuse)

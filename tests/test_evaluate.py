@@ -8,9 +8,10 @@ import torch
 
 from e2e_segpose.bop_results import read_bop_results
 from e2e_segpose.data.bop_dataset import BopDataset
-from e2e_segpose.evaluate import Evaluation, evaluate, match_estimates, write_bop_files
+from e2e_segpose.evaluate import Evaluation, evaluate, match_estimates
 from e2e_segpose.fusion.types import FusionConfig, PoseEstimate
 from e2e_segpose.model import SegPoseNet
+from e2e_segpose.reports.tables import write_bop_files
 
 
 def test_estimates_are_matched_to_the_right_instances(tiny_root):

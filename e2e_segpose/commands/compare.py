@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import sys
 
 from e2e_segpose.commands._shared import (
     STRATEGY_HELP,
@@ -72,17 +71,12 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from e2e_segpose.data.bop_dataset import BopDataset
-    from e2e_segpose.data.checks import SizeCheckedSamples
-    from e2e_segpose.device import select_device
-    from e2e_segpose.evaluate import evaluate, write_report
     from e2e_segpose.fusion.types import FusionConfig
-    from e2e_segpose.metrics import paired_comparison
     from e2e_segpose.model import load_checkpoint
+    from e2e_segpose.reports.comparison import ComparisonSource, compare_checkpoints, write_comparison
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
     from e2e_segpose.train.loop import CHECKPOINT_NAME
     from e2e_segpose.train.recipe import recipe_path
-    from e2e_segpose.trained import load_trained
 
     out = Path(args.out)
     recipe, config = load_e2e_recipe(args.recipe)
@@ -100,104 +94,26 @@ def run(args: argparse.Namespace) -> int:
         history = finetune(
             args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device
         )
-
-    device = select_device(args.device)
-    dataset = BopDataset(args.data, args.split)
-    rows, keypoints, reference = [], [], None
-    for label, checkpoint in (("baseline", Path(args.baseline)), ("fine-tuned", finetuned)):
-        trained = load_trained(checkpoint, dataset.objects, device=str(device))
-        [evaluation] = evaluate(
-            trained.network,
-            SizeCheckedSamples(dataset, trained.recipe.data.image_size),
-            trained.objects,
-            input_size=trained.recipe.data.input_size,
-            strategies=args.strategies,
-            device=device,
-            configs=[FusionConfig(conf_threshold=args.conf_threshold)],
-            canonical_symmetric=trained.recipe.data.canonical_symmetric,
-            batch_size=args.batch_size,
-        )
-        summary = write_report(evaluation, out / f"eval_{label}")
-        if reference is None:
-            reference = evaluation.strategies[_reference_strategy(evaluation.strategies)].results
-        for row in summary["strategies"]:
-            paired = paired_comparison(reference, evaluation.strategies[row["strategy"]].results)
-            paired_columns = {"gained": paired.gained, "lost": paired.lost, "McNemar p": round(paired.p_value, 4)}
-            rows.append(dict(model=label, **row, **paired_columns))
-        if summary["keypoints"]:
-            keypoints.append(dict(model=label, **summary["keypoints"][-1]))
-    command = "segpose compare"
-    if sys.argv[1:2] == ["compare"]:
-        command += " " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-    recipe_file = recipe_path(args.recipe) if args.finetuned is None else None
-    write_results(Path(args.results), rows, keypoints, history, command, recipe_file, args)
+    comparison = compare_checkpoints(
+        [("baseline", Path(args.baseline)), ("fine-tuned", finetuned)],
+        args.data,
+        args.split,
+        out,
+        strategies=args.strategies,
+        device=args.device,
+        config=FusionConfig(conf_threshold=args.conf_threshold),
+        batch_size=args.batch_size,
+    )
+    source = ComparisonSource(
+        command=shlex.join(args.command_line),
+        data=args.data,
+        split=args.split,
+        baseline=args.baseline,
+        out=args.out,
+        conf_threshold=args.conf_threshold,
+        recipe_file=recipe_path(args.recipe) if args.finetuned is None else None,
+        finetuned=args.finetuned,
+    )
+    write_comparison(args.results, comparison, history, source)
     print(Path(args.results).read_text())
     return 0
-
-
-def write_results(
-    path,
-    rows: list[dict],
-    keypoints: list[dict],
-    history: list[dict],
-    command: str,
-    recipe_file,
-    args: argparse.Namespace,
-) -> None:
-    """Write the comparison table, what explains it and the command and recipe to ``path`` (Markdown).
-
-    ``keypoints``: per model, the ``average`` row of its keypoint diagnostics; ``history``: the
-    fine-tuning log, one dict per epoch; ``recipe_file``: the fine-tuning recipe, ``None`` when
-    a fine-tuned checkpoint was given (``--finetuned``).
-    """
-    from e2e_segpose.files import atomic_write_bytes
-    from e2e_segpose.metrics import markdown_table, table_number
-
-    columns = ["model", "strategy", "REP-5px", "ADD-0.1d", "gained", "lost", "McNemar p"]
-    columns += ["fusion ms/object", "instances", "detected", "depth est/gt"]
-    table = markdown_table(columns, [[row[c] for c in columns] for row in rows])
-    kp_columns = [c for c in (keypoints[0] if keypoints else {}) if c not in ("object", "cells")]
-    kp_table = "(no foreground cell in the test images)\n"
-    if keypoints:
-        kp_rows = [[table_number(row.get(c, "")) for c in kp_columns] for row in keypoints]
-        kp_table = markdown_table(kp_columns, kp_rows)
-    logged = {key for row in history for key in row if key != "loss_kl" or row[key]}  # L_kl only when trained on
-    log_keys = ("epoch", "loss_pose", "loss_kl", "pose_seen", "pose_used", "pose_capped", "loss_pos", "loss_conf")
-    log_columns = [c for c in log_keys if c in logged]
-    log_table = markdown_table(log_columns, [[table_number(row.get(c, "")) for c in log_columns] for row in history])
-    if recipe_file is None:
-        source = f"fine-tuned checkpoint `{args.finetuned}`"
-        recipe_text = f"\nThe fine-tuning recipe is the one stored in `{args.finetuned}`.\n"
-    else:
-        source = f"fine-tuned with `{recipe_file.name}` into `{args.out}/finetune`"
-        recipe_text = f"\nwith the recipe `{recipe_file.name}`:\n\n```toml\n{recipe_file.read_text().strip()}\n```\n"
-    text = (
-        "# Baseline vs end-to-end fine-tuning\n\n"
-        f"Held-out split `{args.split}` of `{args.data}`; baseline checkpoint `{args.baseline}`, {source}. "
-        "REP-5px and ADD-0.1d in % (ADD-S for symmetric objects), averaged over objects; gained / lost: "
-        "ground-truth instances this row gets right by ADD-0.1d and the baseline's B-10 wrong, and the "
-        "reverse, with the exact McNemar p of the difference; fusion ms per ground-truth object on this "
-        "machine's CPU (the strategy's selection and PnP; the instance detection the strategies share is in "
-        "`OUT/eval_*/timings.json`); detected: instances that got a pose; depth est/gt: median estimated over "
-        f"true distance of the detected instances; keypoint-confidence threshold {args.conf_threshold} (the "
-        "authors': 0.5).\n\n"
-        + table
-        + "\nKeypoints of the held-out foreground cells, averaged over objects (`OUT/eval_*/keypoints.md` has "
-        "them per object): segmentation accuracy, error of the predicted 2D keypoints in input pixels (mean, "
-        "median), the same error for keypoints left at their cell centres, the fractions within 5 and 10 px, the "
-        "mean confidence and the fraction above the fusion's threshold.\n\n"
-        + kp_table
-        + "\nFine-tuning log (`history.csv` of the run), per-batch means: pose loss, the pose-distribution "
-        "loss when the recipe has one, ground-truth instances seen, used (a RANSAC start and a converged "
-        "weighted PnP) and capped (pose loss at `loss_cap`, hence no gradient).\n\n"
-        + log_table
-        + f"\nProduced by:\n\n```bash\n{command}\n```\n"
-        + recipe_text
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, text.encode())
-
-
-def _reference_strategy(strategies: dict) -> str:
-    """The strategy the paired comparison is against: ``B-10`` when evaluated, else the first."""
-    return "B-10" if "B-10" in strategies else next(iter(strategies))

@@ -79,20 +79,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import shutil
     from pathlib import Path
 
     from e2e_segpose.commands._shared import with_epochs
-    from e2e_segpose.data.bop_dataset import BopDataset
     from e2e_segpose.data.synth import generate_split
-    from e2e_segpose.device import select_device
-    from e2e_segpose.evaluate import evaluate, oracle_truth, write_report
-    from e2e_segpose.fusion.types import FusionConfig
-    from e2e_segpose.predict import Predictor
+    from e2e_segpose.reports.demo_report import DemoSetup, write_demo_report
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.loop import CHECKPOINT_NAME, install_pretrained
     from e2e_segpose.train.recipe import load_recipe
-    from e2e_segpose.trained import load_trained
 
     out = Path(args.out)
     recipe = with_epochs(load_recipe(args.recipe), args.epochs)
@@ -120,37 +114,17 @@ def run(args: argparse.Namespace) -> int:
 
     report = out / "report"
     print(f"[3/3] evaluating on the held-out split into {report}")
-    device = select_device(args.device)
-    test = BopDataset(data, "test")
-    trained = load_trained(checkpoint, test.objects, device=str(device))
-    authors, relaxed = evaluate(  # one network pass, scored with both keypoint-confidence thresholds
-        trained.network,
-        test,
-        trained.objects,
-        input_size=trained.recipe.data.input_size,
+    setup = DemoSetup(recipe.name, args.n_train, args.n_test, args.relaxed_conf, args.pretrained)
+    write_demo_report(
+        checkpoint,
+        data,
+        report,
+        setup,
         strategies=args.strategies,
-        device=device,
-        configs=[FusionConfig(), FusionConfig(conf_threshold=args.relaxed_conf)],
-        canonical_symmetric=trained.recipe.data.canonical_symmetric,
+        figures=args.figures,
+        device=args.device,
         batch_size=args.batch_size,
     )
-    summary = write_report(authors, report)
-    write_report(relaxed, report / "relaxed")
-    for name in ("loss.png", "history.csv"):
-        shutil.copyfile(out / "train" / name, report / name)
-    figures = report / "figures"
-    figures.mkdir(exist_ok=True)
-    predictor = Predictor.from_checkpoint(checkpoint, device=str(device))
-    for i in range(min(args.figures, len(test))):
-        sample = test[i]
-        # outlines of the truth as the network learnt it: symmetric objects in their canonical pose
-        poses = oracle_truth(sample, trained.objects, trained.recipe.data.canonical_symmetric)
-        truth = [(*pose, bool(inst.mask_visib.any())) for pose, inst in zip(poses, sample.instances)]
-        for strategy in args.strategies:
-            figure = figures / f"test_{i:04d}_{strategy.replace('-', '')}.png"
-            title = f"test image {i} ({strategy})"
-            predictor.predict(sample.image, strategy, figure=figure, title=title, ground_truth=truth)
-    write_readme(report, summary, recipe.name, args)
     print("authors' thresholds:\n" + (report / "summary.md").read_text())
     print(f"keypoint-confidence threshold {args.relaxed_conf}:\n" + (report / "relaxed" / "summary.md").read_text())
     print(f"demo finished: report in {report}/README.md (tables, loss plot, figures)")
@@ -165,35 +139,3 @@ def same_weights(a, b) -> bool:
 
     sa, sb = (load_checkpoint(path).network.state_dict() for path in (a, b))
     return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
-
-
-def write_readme(report, summary: dict, recipe_title: str, args: argparse.Namespace) -> None:
-    """``report/README.md``: what each file holds, the summary table and the timings."""
-    timings = summary["timings"]
-    trained_on = (
-        f"{args.n_train} synthetic images"
-        if args.pretrained is None
-        else f"the synthetic images of its own training run (installed from `{args.pretrained}`)"
-    )
-    text = (
-        "# e2e-segpose demo report\n\n"
-        f"Tiny SegPoseNet trained with the `{recipe_title}` recipe on {trained_on} of the six "
-        f"embedded objects, evaluated on {args.n_test} held-out, heavily occluded images. REP-5px and "
-        "ADD-0.1d in % (ADD-S for the symmetric can and bowl), averaged over objects.\n\n"
-        + "With the authors' fusion thresholds (class probability 0.3, keypoint confidence 0.5):\n\n"
-        + (report / "summary.md").read_text()
-        + f"\nWith the keypoint-confidence threshold lowered to {args.relaxed_conf} (`relaxed/`), scored on the "
-        "same network outputs. A CPU-trained network's confidences, trained toward exp(-tau * error), pass 0.5 "
-        "only where its keypoints are within about 10 px of the truth, so at the authors' threshold B-n and HC "
-        "pose few instances (`keypoints.md`: errors and confidences).\n\n"
-        + (report / "relaxed" / "summary.md").read_text()
-        + f"\nNetwork: {timings['network_ms_per_image_mean']:.1f} ms per image (mean, this machine); instance "
-        f"detection, shared by the strategies: {timings['detection_ms_per_object']} ms per object (the fusion "
-        "ms/object above are each strategy's selection and PnP).\n\n"
-        "Files: `summary.csv|md` (one row per strategy), `table_<strategy>.csv|md` (per object, as the paper's "
-        "Tables 1 and 4), `keypoints.csv|md` (per object: keypoint errors against the cell-centre level, "
-        "confidences), `timings.json`, `loss.png` and `history.csv` (training), `figures/` (the paper's Fig. 3 "
-        "rows, `test_<image>_<strategy>.png`: segmentation, all candidates, the strategy's selection, pose; "
-        "ground truth green, dashed where the object is fully hidden, estimate red).\n"
-    )
-    (report / "README.md").write_text(text)

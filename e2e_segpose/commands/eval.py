@@ -1,5 +1,5 @@
 """``segpose eval CKPT --data DIR [--split test] --out DIR [--bop-csv PATH]``: per-object tables for each
-strategy, and optionally BOP'19 results files (:func:`e2e_segpose.evaluate.write_bop_files`)."""
+strategy, and optionally BOP'19 results files (:mod:`e2e_segpose.reports.checkpoint_eval`)."""
 
 from __future__ import annotations
 
@@ -58,40 +58,29 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from e2e_segpose.data.bop_dataset import BopDataset
-    from e2e_segpose.data.checks import SizeCheckedSamples, warn_unmodelled_ids
-    from e2e_segpose.device import select_device
-    from e2e_segpose.evaluate import evaluate, write_bop_files, write_report
     from e2e_segpose.fusion.types import FusionConfig
-    from e2e_segpose.trained import load_trained
+    from e2e_segpose.reports.checkpoint_eval import evaluate_checkpoint
 
-    device = select_device(args.device)
-    dataset = BopDataset(args.data, args.split)
-    trained = load_trained(args.checkpoint, dataset.objects, device=str(device))
-    warn_unmodelled_ids(dataset.annotated_ids(), [o.obj_id for o in trained.objects], str(dataset.split_dir))
-    samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size, args.max_images)
-    [evaluation] = evaluate(
-        trained.network,
-        samples,
-        trained.objects,
-        input_size=trained.recipe.data.input_size,
+    report = evaluate_checkpoint(
+        args.checkpoint,
+        args.data,
+        args.split,
+        args.out,
         strategies=args.strategies,
-        device=device,
+        device=args.device,
+        config=FusionConfig(conf_threshold=args.conf_threshold),
         seed=args.seed,
         single_instance=args.single_instance,
-        configs=[FusionConfig(conf_threshold=args.conf_threshold)],
-        canonical_symmetric=trained.recipe.data.canonical_symmetric,
+        max_images=args.max_images,
         batch_size=args.batch_size,
-        bop_rows=args.bop_csv is not None,
+        bop_csv=args.bop_csv,
     )
-    summary = write_report(evaluation, args.out)
-    bop_files = [] if args.bop_csv is None else write_bop_files(evaluation, args.bop_csv)
     print((Path(args.out) / "summary.md").read_text())
-    timings = summary["timings"]
+    timings = report.summary["timings"]
     print(
         f"network {timings['network_ms_per_image_mean']:.1f} ms/image, instance detection "
         f"{timings['detection_ms_per_object']} ms/object; tables in {args.out}"
     )
-    for path in bop_files:
+    for path in report.bop_files:
         print(f"BOP'19 results: {path}")
     return 0

@@ -98,83 +98,26 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import csv
-    from pathlib import Path
+    from e2e_segpose.reports.authors_report import AuthorsSetup, write_authors_report
 
-    from torch.utils.data import Subset
-
-    from e2e_segpose.authors_data import ALIGNMENT_WARN_MM, AUTHORS_DATASETS, authors_objects, read_authors_files
-    from e2e_segpose.authors_eval import SelfCheckFailed, evaluate_authors, write_paper_table
-    from e2e_segpose.bop_results import results_filename, write_bop_results
-    from e2e_segpose.data.bop_dataset import BopDataset
-    from e2e_segpose.device import select_device
-    from e2e_segpose.evaluate import write_report
-    from e2e_segpose.metrics import markdown_table
-    from e2e_segpose.model import load_authors_checkpoint
-
-    spec = AUTHORS_DATASETS[args.dataset]
-    out = Path(args.out or f"eval-authors-{spec.bop_name}")
-    csv_name = None if args.bop_csv is None else results_filename(args.bop_csv, spec.bop_name, "test")
-    files = read_authors_files(args.authors_data, spec)
-    split_dir = Path(args.data) / args.split
-    if not split_dir.is_dir():
-        raise FileNotFoundError(
-            f"--data {args.data}: the split folder {split_dir} is missing (unzip BOP's {spec.bop_name} test images "
-            f"into ROOT/{args.split}, or name the split with --split)"
-        )
-    symmetric = set(spec.symmetric_ids)
-    dataset = BopDataset(
-        args.data, args.split, spec.obj_ids, symmetric_ids=symmetric, names=spec.names, targets=args.targets
+    setup = AuthorsSetup(
+        dataset=args.dataset,
+        weights=args.weights,
+        authors_data=args.authors_data,
+        data=args.data,
+        split=args.split,
+        targets=args.targets,
+        out=args.out,
+        max_images=args.max_images,
+        bop_method=args.bop_csv,
+        self_check_images=args.self_check_images,
+        self_check_px=args.self_check_px,
+        evaluate_anyway=args.no_self_check,
+        input_size=args.input_size,
+        seed=args.seed,
+        device=args.device,
     )
-    try:
-        network = load_authors_checkpoint(args.weights, spec.num_objects)
-    except ValueError as exc:
-        raise ValueError(f"--weights is not the authors' {spec.title} network ({spec.weights_name}): {exc}") from None
-    objects, alignments = authors_objects(spec, files, dataset.objects)
-    rows = [
-        (o.name, o.obj_id, a.start, round(a.start_residual * 1000, 3), round(a.residual * 1000, 3))
-        for o, a in zip(objects, alignments)
-    ]
-    out.mkdir(parents=True, exist_ok=True)
-    with (out / "alignment.csv").open("w", newline="") as f:
-        csv.writer(f).writerows([("object", "obj_id", "start", "start residual mm", "residual mm"), *rows])
-    alignment = markdown_table(["object", "obj_id", "start", "start mm", "residual mm"], rows, align="lrlrr")
-    large = [f"{name} ({mm} mm)" for name, _, _, _, mm in rows if mm > ALIGNMENT_WARN_MM]
-
-    def report(check) -> None:
-        text = check.report()
-        (out / "self_check.md").write_text(text + "\n")
-        print(text)
-        print(f"\nThe authors' model points against the BOP models ({spec.bop_name}), after alignment:\n{alignment}")
-        if large:
-            print(f"warning: alignment residual above {ALIGNMENT_WARN_MM:g} mm for {', '.join(large)}")
-        if not check.passed and args.no_self_check:
-            print("--no-self-check: evaluating all images anyway.")
-
-    samples = dataset if args.max_images is None else Subset(dataset, range(min(args.max_images, len(dataset))))
-    size = (args.input_size, args.input_size)
-    try:
-        run_ = evaluate_authors(
-            network,
-            samples,
-            objects,
-            input_size=size,
-            device=select_device(args.device),
-            seed=args.seed,
-            check_images=args.self_check_images,
-            check_threshold_px=args.self_check_px,
-            stop_on_failure=not args.no_self_check,
-            on_check=report,
-        )
-    except SelfCheckFailed:
+    if write_authors_report(setup) is None:
         print("Stopping without evaluating the other images (exit 2); --no-self-check evaluates them anyway.")
         return 2
-    write_report(run_.evaluation, out)
-    write_paper_table(run_.table(), spec, out)
-    if csv_name is not None:
-        write_bop_results(out / csv_name, run_.bop_rows)
-    print()
-    print((out / "paper_table.md").read_text())
-    network_ms = sum(run_.evaluation.network_ms) / max(len(run_.evaluation.network_ms), 1)
-    print(f"{run_.evaluation.images} images, network {network_ms:.1f} ms/image; tables in {out}")
     return 0
