@@ -38,9 +38,10 @@ import torch
 from tqdm import tqdm
 
 from e2e_segpose.data.bop_dataset import BopDataset
-from e2e_segpose.evaluate import evaluate, write_report
+from e2e_segpose.evaluate import evaluate
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.recipe import Recipe
+from e2e_segpose.reports.tables import write_report
 from e2e_segpose.train.baseline import (
     epoch_loader,
     make_optimizer,
