@@ -48,12 +48,12 @@ demo-network: $(STAMP)
 # at the authors' keypoint-confidence threshold (COMPARE_CONF=0 relaxes it). With the shipped
 # fine-tuned network (FINETUNED) it is evaluated as it is (minutes); without it, `segpose compare`
 # fine-tunes with train/recipes/e2e_demo.toml first (hours on a CPU: make compare-network).
-COMPARE_CONF ?= 0.5
+COMPARE_CONF ?=
 FINETUNED ?= train/pretrained/demo_e2e.pt
 
 compare: $(STAMP)
 	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data \
-		--out $(DEMO_OUT)/compare --conf-threshold $(COMPARE_CONF) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
+		--out $(DEMO_OUT)/compare $(if $(COMPARE_CONF),--conf-threshold $(COMPARE_CONF)) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
 
 # Reproduces train/pretrained/demo_e2e.pt: the demo checkpoint fine-tuned end to end with
 # train/recipes/e2e_demo.toml (60,000 samples; resumable: re-run the same command).

@@ -3,7 +3,7 @@
 The pose tables say *whether* fusion worked; this table says *why not*. B-n and HC keep only the
 candidates whose confidence exceeds the fusion threshold, and RANSAC-EPnP needs candidates within
 its inlier threshold, so a network whose keypoints are tens of pixels off, or whose confidences
-never pass 0.5, cannot give good poses whatever the fusion. Per object class, over the
+never pass the threshold, cannot give good poses whatever the fusion. Per object class, over the
 ground-truth foreground cells of the test images (labelled as in training,
 :func:`e2e_segpose.data.targets.make_grid_targets`), with distances in input pixels:
 
@@ -26,6 +26,7 @@ import torch
 
 from e2e_segpose.data.targets import GridTargets
 from e2e_segpose.files import atomic_write_bytes, atomic_write_csv
+from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, table_number
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
 from e2e_segpose.objects import ObjectModel
@@ -41,14 +42,17 @@ class KeypointDiagnostics:
     Args:
         objects: the network's objects, in class order (class ``k`` is ``objects[k - 1]``).
         input_size: network input ``(W, H)`` in pixels (regression units -> pixels).
-        conf_threshold: the fusion's keypoint-confidence threshold (authors: 0.5).
+        conf_threshold: the fusion's keypoint-confidence threshold (default: the authors').
 
     Attributes:
         skipped: images the caller could not make grid targets for (counted, not added).
     """
 
     def __init__(
-        self, objects: Sequence[ObjectModel], input_size: tuple[int, int], conf_threshold: float = 0.5
+        self,
+        objects: Sequence[ObjectModel],
+        input_size: tuple[int, int],
+        conf_threshold: float = FusionConfig.conf_threshold,
     ) -> None:
         self.objects = list(objects)
         self.input_size = (int(input_size[0]), int(input_size[1]))

@@ -173,7 +173,7 @@ def score(
     kp3d = as_tensor(keypoints_3d, "keypoints_3d", (num_classes - 1, num_kp, 3), "cpu").double()
     cameras = batch_cameras(camera_K, batch)
     ids = check_obj_ids(obj_ids, num_classes - 1)
-    needs_truth = any(s.kind == "oracle" for s in parsed)
+    needs_truth = any(s.spec.needs_ground_truth for s in parsed)
     gt_2d = project_ground_truth(ground_truth, batch, kp3d, cameras, ids) if needs_truth else [None] * batch
     output = _on_cpu(output)
     detected: dict[tuple[float, float, float, int], tuple[list[list[InstanceCells]], float]] = {}
@@ -195,7 +195,7 @@ def score(
                 posed = [
                     ransac_poses(corrs, cameras[b], seed=seed, config=config) for b, corrs in enumerate(selections)
                 ]
-                if strategy.kind == "wpnp":
+                if strategy.spec.refined:
                     estimates.poses[name] = _refined(posed, kp3d, cameras, config)
                 else:
                     estimates.poses[name] = [[estimate for estimate, _ in image] for image in posed]

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from e2e_segpose.cli import build_parser, main
-from e2e_segpose.commands._shared import STRATEGY_HELP
+from e2e_segpose.commands._shared import STRATEGY_FORMS
 from e2e_segpose.fusion.types import parse_strategy
 
 
@@ -87,11 +87,11 @@ def test_the_help_lists_the_valid_strategies(command, capsys):
     with pytest.raises(SystemExit) as info:
         main([command, "--help"])
     assert info.value.code == 0
-    assert STRATEGY_HELP.replace(" ", "") in "".join(capsys.readouterr().out.split())  # argparse wraps the help
+    assert STRATEGY_FORMS.replace(" ", "") in "".join(capsys.readouterr().out.split())  # argparse wraps the help
 
 
 def test_every_strategy_form_the_help_lists_parses():
-    forms = re.findall(r"(?<![\w-])(NF|HC|B-<n>|oracle|wpnp-<n>|wpnp)(?![\w-])", STRATEGY_HELP)
+    forms = re.findall(r"(?<![\w-])(NF|HC|B-<n>|oracle|wpnp-<n>|wpnp)(?![\w-])", STRATEGY_FORMS)
     assert sorted(set(forms)) == ["B-<n>", "HC", "NF", "oracle", "wpnp", "wpnp-<n>"]
     examples = [form.replace("<n>", "3") for form in forms]
     assert [str(parse_strategy(name)) for name in examples] == examples

@@ -13,8 +13,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
-STRATEGY_HELP = "NF, HC, B-<n> (n >= 1, e.g. B-10), oracle, wpnp or wpnp-<n> (case-insensitive)"
-"""The fusion strategies the commands accept, as their ``--help`` lists them (``fusion.types.parse_strategy``)."""
+from e2e_segpose.fusion.strategies import STRATEGY_FORMS
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,6 +50,27 @@ def add_batch_size_argument(parser: argparse.ArgumentParser) -> None:
         default=8,
         help="test images per network pass; their instances are scored together (default: 8)",
     )
+
+
+def add_conf_threshold_argument(parser: argparse.ArgumentParser, advice: str = "") -> None:
+    """``--conf-threshold``: the fusion's keypoint-confidence threshold; not given, ``FusionConfig``'s default.
+
+    ``advice`` is appended to the help. :func:`fusion_config` turns the parsed value into the settings.
+    """
+    parser.add_argument(
+        "--conf-threshold",
+        type=probability,
+        default=None,
+        help="keypoint-confidence threshold of the fusion (default: the authors', FusionConfig.conf_threshold)"
+        + advice,
+    )
+
+
+def fusion_config(conf_threshold: float | None):
+    """The fusion's settings (``FusionConfig``) with ``--conf-threshold`` when given, else the authors'."""
+    from e2e_segpose.fusion.types import FusionConfig
+
+    return FusionConfig() if conf_threshold is None else FusionConfig(conf_threshold=conf_threshold)
 
 
 def with_epochs(recipe, epochs: int | None):
@@ -200,20 +220,21 @@ def recipe_name(text: str) -> str:
 
 
 def strategy(text: str) -> str:
-    """One fusion strategy (:data:`STRATEGY_HELP`), returned as its canonical name (``"b-10"`` -> ``"B-10"``)."""
-    from e2e_segpose.fusion.types import parse_strategy
+    """One fusion strategy (:data:`~e2e_segpose.fusion.strategies.STRATEGY_FORMS`), by its canonical name
+    (``"b-10"`` -> ``"B-10"``)."""
+    from e2e_segpose.fusion.strategies import parse_strategy
 
     try:
         return str(parse_strategy(text))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"unknown fusion strategy {text!r}; valid: {STRATEGY_HELP}") from None
+        raise argparse.ArgumentTypeError(f"unknown fusion strategy {text!r}; valid: {STRATEGY_FORMS}") from None
 
 
 def strategies(text: str) -> list[str]:
     """Comma-separated fusion strategies, at least one, no repeats."""
     names = [strategy(part) for part in text.split(",") if part.strip()]
     if not names:
-        raise argparse.ArgumentTypeError(f"give at least one fusion strategy ({STRATEGY_HELP}), got {text!r}")
+        raise argparse.ArgumentTypeError(f"give at least one fusion strategy ({STRATEGY_FORMS}), got {text!r}")
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise argparse.ArgumentTypeError(f"{', '.join(repeated)} given twice in {text!r}")

@@ -16,14 +16,15 @@ import argparse
 import shlex
 
 from e2e_segpose.commands._shared import (
-    STRATEGY_HELP,
+    STRATEGY_FORMS,
     add_batch_size_argument,
+    add_conf_threshold_argument,
     add_device_argument,
     existing_dir,
     existing_file,
+    fusion_config,
     out_dir,
     out_file,
-    probability,
     recipe_name,
     strategies,
 )
@@ -54,14 +55,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--strategies",
         type=strategies,
         default="B-10,wpnp",
-        help=f"comma-separated fusion strategies (default B-10,wpnp) from: {STRATEGY_HELP}",
+        help=f"comma-separated fusion strategies (default B-10,wpnp) from: {STRATEGY_FORMS}",
     )
-    parser.add_argument(
-        "--conf-threshold",
-        type=probability,
-        default=0.5,
-        help="keypoint-confidence threshold of the fusion (authors: 0.5)",
-    )
+    add_conf_threshold_argument(parser)
     add_device_argument(parser)
     add_batch_size_argument(parser)
     parser.set_defaults(func=run, resumable=True)
@@ -71,7 +67,6 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from e2e_segpose.fusion.types import FusionConfig
     from e2e_segpose.model import load_checkpoint
     from e2e_segpose.reports.comparison import ComparisonSource, compare_checkpoints, write_comparison
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
@@ -94,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
         history = finetune(
             args.baseline, recipe, config, args.data, out / "finetune", resume=finetuned.exists(), device=args.device
         )
+    config = fusion_config(args.conf_threshold)
     comparison = compare_checkpoints(
         [("baseline", Path(args.baseline)), ("fine-tuned", finetuned)],
         args.data,
@@ -101,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         out,
         strategies=args.strategies,
         device=args.device,
-        config=FusionConfig(conf_threshold=args.conf_threshold),
+        config=config,
         batch_size=args.batch_size,
     )
     source = ComparisonSource(
@@ -110,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         split=args.split,
         baseline=args.baseline,
         out=args.out,
-        conf_threshold=args.conf_threshold,
+        conf_threshold=config.conf_threshold,
         recipe_file=recipe_path(args.recipe) if args.finetuned is None else None,
         finetuned=args.finetuned,
     )

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 
 from e2e_segpose.commands._shared import (
-    STRATEGY_HELP,
+    STRATEGY_FORMS,
     add_batch_size_argument,
     add_device_argument,
     existing_file,
@@ -56,15 +56,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--strategies",
         type=strategies,
         default=DEMO_STRATEGIES,
-        help=f"comma-separated fusion strategies (default {DEMO_STRATEGIES}) from: {STRATEGY_HELP}",
+        help=f"comma-separated fusion strategies (default {DEMO_STRATEGIES}) from: {STRATEGY_FORMS}",
     )
     parser.add_argument(
         "--relaxed-conf",
         type=probability,
         default=0.0,
         help=(
-            "also evaluate with this keypoint-confidence threshold instead of the authors' 0.5 "
-            "(default 0; report/relaxed)"
+            "also evaluate with this keypoint-confidence threshold instead of the authors' "
+            "(FusionConfig.conf_threshold; default 0; report/relaxed)"
         ),
     )
     parser.add_argument(

@@ -6,16 +6,17 @@ from __future__ import annotations
 import argparse
 
 from e2e_segpose.commands._shared import (
-    STRATEGY_HELP,
+    STRATEGY_FORMS,
     add_batch_size_argument,
+    add_conf_threshold_argument,
     add_device_argument,
     bop_csv,
     existing_dir,
     existing_file,
+    fusion_config,
     non_negative_int,
     out_dir,
     positive_int,
-    probability,
     strategies,
 )
 
@@ -30,7 +31,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--strategies",
         type=strategies,
         default="NF,HC,B-10,oracle",
-        help=f"comma-separated fusion strategies (default: NF,HC,B-10,oracle) from: {STRATEGY_HELP}",
+        help=f"comma-separated fusion strategies (default: NF,HC,B-10,oracle) from: {STRATEGY_FORMS}",
     )
     parser.add_argument(
         "--bop-csv",
@@ -46,21 +47,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     add_device_argument(parser)
     add_batch_size_argument(parser)
     parser.add_argument("--seed", type=non_negative_int, default=0, help="RANSAC seed")
-    parser.add_argument(
-        "--conf-threshold",
-        type=probability,
-        default=0.5,
-        help="keypoint-confidence threshold of the fusion (authors: 0.5)",
-    )
+    add_conf_threshold_argument(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from e2e_segpose.fusion.types import FusionConfig
     from e2e_segpose.reports.checkpoint_eval import evaluate_checkpoint
 
+    config = fusion_config(args.conf_threshold)
     report = evaluate_checkpoint(
         args.checkpoint,
         args.data,
@@ -68,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         strategies=args.strategies,
         device=args.device,
-        config=FusionConfig(conf_threshold=args.conf_threshold),
+        config=config,
         seed=args.seed,
         single_instance=args.single_instance,
         max_images=args.max_images,

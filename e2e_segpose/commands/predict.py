@@ -16,14 +16,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from e2e_segpose.commands._shared import (
-    STRATEGY_HELP,
+    STRATEGY_FORMS,
+    add_conf_threshold_argument,
     add_device_argument,
     bop_csv,
     camera,
     counted,
     existing_file,
+    fusion_config,
     out_dir,
-    probability,
     strategy,
 )
 
@@ -44,7 +45,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("images", nargs="+", type=existing_file, help="RGB image files")
     parser.add_argument("--out", required=True, type=out_dir, help="folder for poses.json and the figures")
     parser.add_argument(
-        "--strategy", type=strategy, default="B-10", help=f"fusion strategy (default B-10): {STRATEGY_HELP}"
+        "--strategy", type=strategy, default="B-10", help=f"fusion strategy (default B-10): {STRATEGY_FORMS}"
     )
     parser.add_argument(
         "--camera",
@@ -53,12 +54,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="FX,FY,CX,CY",
         help="intrinsics of the images in pixels (default: the training camera)",
     )
-    parser.add_argument(
-        "--conf-threshold",
-        type=probability,
-        default=0.5,
-        help="keypoint-confidence threshold of the fusion (authors: 0.5; lower it for a network whose "
-        "confidences stay low, such as a CPU-trained demo network)",
+    add_conf_threshold_argument(
+        parser, "; lower it for a network whose confidences stay low, such as a CPU-trained demo network"
     )
     parser.add_argument(
         "--bop-csv",
@@ -147,12 +144,12 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.bop_results import image_results, write_bop_results
     from e2e_segpose.data.image_io import read_image
     from e2e_segpose.device import select_device
-    from e2e_segpose.fusion.types import FusionConfig
+    from e2e_segpose.fusion.strategies import parse_strategy
     from e2e_segpose.geometry import intrinsics_matrix
     from e2e_segpose.predict import Predictor, write_predictions
 
-    if args.strategy == "oracle":
-        raise ValueError("--strategy oracle needs the ground truth, which predict does not have")
+    if parse_strategy(args.strategy).spec.needs_ground_truth:
+        raise ValueError(f"--strategy {args.strategy} needs the ground truth, which predict does not have")
     keys = image_keys(args.images)
     ids = None if args.bop_csv is None else bop_ids(args.images)
     images = [read_image(p) for p in args.images]  # fail early, naming the unreadable file
@@ -166,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = Predictor.from_checkpoint(args.checkpoint, K, size, device=str(select_device(args.device)))
     for image, path in zip(images, args.images):  # before any output is written
         predictor.check_image(image, path)
-    config = FusionConfig(conf_threshold=args.conf_threshold)
+    config = fusion_config(args.conf_threshold)
     out = Path(args.out)
     removed = remove_previous_run(out)
     if removed:

@@ -11,10 +11,11 @@ the third by the differentiable weighted PnP), one module each:
 3. :mod:`~e2e_segpose.fusion.ransac` -- ``ransac_epnp``: seeded ``cv2.solvePnPRansac`` with EPnP
    (``PnPSolution``, ``PoseEstimate``).
 
-Beside them: :mod:`~e2e_segpose.fusion.types` (strategies, ``FusionConfig`` and the stages'
-results), :mod:`~e2e_segpose.fusion.ground_truth` (the oracle's projected and matched ground
-truth) and :mod:`~e2e_segpose.fusion.checks` (argument checks). Each module imports only those
-before it in the order ``types``, ``checks``, ``instances``, ``ground_truth``, ``selection``,
+Beside them: :mod:`~e2e_segpose.fusion.strategies` (the strategy registry, ``Strategy``,
+``parse_strategy``), :mod:`~e2e_segpose.fusion.types` (``FusionConfig`` and the stages' results),
+:mod:`~e2e_segpose.fusion.ground_truth` (the oracle's projected and matched ground truth) and
+:mod:`~e2e_segpose.fusion.checks` (argument checks). Each module imports only those before it in
+the order ``strategies``, ``types``, ``checks``, ``instances``, ``ground_truth``, ``selection``,
 ``ransac``. This ``__init__`` imports nothing: import from the modules.
 
 The strategy dispatch, ``estimate_poses`` (all stages on a batch, including the ``wpnp``

@@ -52,13 +52,14 @@ def select_correspondences(
     device = instance.keypoints.device
     x3d = as_tensor(keypoints_3d, "keypoints_3d", (num_kp, 3), device)
     kp_index = torch.arange(num_kp, device=device)
-    if strategy.kind in ("B", "HC", "wpnp"):  # wpnp: the B-n selection that initialises it
+    selection = strategy.spec.selection
+    if selection == "confident":  # also wpnp: the B-n selection that initialises it
         n = min(strategy.n, num_cells)
         # A stable descending sort gives the authors' rounds of "argmax, then remove" exactly.
         values, order = torch.sort(instance.confidences.detach(), dim=0, descending=True, stable=True)
         keep = values[:n] > config.conf_threshold  # (n, N)
         cell_index, kp_index = order[:n][keep], kp_index.expand(n, num_kp)[keep]
-    elif strategy.kind == "NF":
+    elif selection == "nearest":
         centroid = instance.cell_centres.mean(dim=0)
         nearest = (instance.cell_centres - centroid).norm(dim=1).argmin()
         cell_index = nearest.expand(num_kp)
@@ -100,7 +101,7 @@ def image_correspondences(
             give no correspondences.
         config: thresholds.
     """
-    oracle = strategy.kind == "oracle"
+    oracle = strategy.spec.needs_ground_truth
     gts = match_ground_truth(instances, ground_truth_2d, obj_ids) if oracle else [None] * len(instances)
     return [
         select_correspondences(
@@ -151,7 +152,7 @@ def correspondences(
     batch, num_classes, num_kp = check_output(output)
     kp3d = as_tensor(keypoints_3d, "keypoints_3d", (num_classes - 1, num_kp, 3), output.kp_offsets.device)
     ids = check_obj_ids(obj_ids, num_classes - 1)
-    if strategy.kind == "oracle":
+    if strategy.spec.needs_ground_truth:
         check_ground_truth(ground_truth_2d, batch)
     detected = detect_instances(output, image_size, single_instance=single_instance, config=config)
     return [

@@ -1,4 +1,4 @@
-"""The fusion's types: strategies, settings, and what each stage returns.
+"""The fusion's types: settings and what each stage returns (strategies: :mod:`~e2e_segpose.fusion.strategies`).
 
 Nothing here computes; :mod:`e2e_segpose.fusion.instances` (stage 1),
 :mod:`e2e_segpose.fusion.selection` (stage 2) and :mod:`e2e_segpose.fusion.ransac` (stage 3)
@@ -8,13 +8,12 @@ produce :class:`InstanceCells`, :class:`Correspondences` and :class:`PnPSolution
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import torch
 
+from e2e_segpose.fusion.strategies import STRATEGY_FORMS, Strategy, parse_strategy  # re-exported for the stages
 from e2e_segpose.layers import RobustKernel
 from e2e_segpose.layers.robust import KERNELS
 
@@ -28,63 +27,6 @@ __all__ = [
     "PnPSolution",
     "PoseEstimate",
 ]
-
-STRATEGY_FORMS = (
-    "'NF', 'HC', 'B-<n>' with an integer n >= 1 (e.g. 'B-10'), 'oracle', "
-    "'wpnp' or 'wpnp-<n>' (B-n RANSAC-EPnP refined by the weighted PnP; n = 10 by default) (case-insensitive)"
-)
-"""The strategy names :func:`parse_strategy` accepts."""
-
-_B_N = re.compile(r"^b-(\d+)$")
-_WPNP_N = re.compile(r"^wpnp(?:-(\d+))?$")
-
-
-# --------------------------------------------------------------------------------------------
-# strategies and settings
-
-
-@dataclass(frozen=True)
-class Strategy:
-    """A candidate-selection strategy.
-
-    Attributes:
-        kind: ``"NF"`` (no fusion), ``"HC"`` (highest confidence), ``"B"`` (n most confident),
-            ``"oracle"`` (closest to the ground truth) or ``"wpnp"`` (``B-n`` RANSAC-EPnP, then
-            the weighted PnP over all the instance's candidates; :mod:`e2e_segpose.wpnp`).
-        n: candidates per keypoint for ``"B"`` and the ``"wpnp"`` start (1 for the others).
-    """
-
-    kind: Literal["NF", "HC", "B", "oracle", "wpnp"]
-    n: int = 1
-
-    def __str__(self) -> str:
-        if self.kind == "B":
-            return f"B-{self.n}"
-        if self.kind == "wpnp":
-            return "wpnp" if self.n == 10 else f"wpnp-{self.n}"
-        return self.kind
-
-
-def parse_strategy(strategy: str | Strategy) -> Strategy:
-    """Parse ``"NF"``, ``"HC"``, ``"B-10"``, ``"b-5"``, ``"oracle"``, ``"wpnp"``, ``"wpnp-5"`` (case-insensitive).
-
-    Raises:
-        ValueError: for any other name, listing the valid forms.
-    """
-    if isinstance(strategy, Strategy):
-        return strategy
-    name = str(strategy).strip().lower()
-    if name in ("nf", "hc"):
-        return Strategy(name.upper())  # type: ignore[arg-type]
-    if name == "oracle":
-        return Strategy("oracle")
-    match = _B_N.match(name)
-    if match and int(match.group(1)) >= 1:
-        return Strategy("B", int(match.group(1)))
-    match = _WPNP_N.match(name)
-    if match and int(match.group(1) or 10) >= 1:
-        return Strategy("wpnp", int(match.group(1) or 10))
-    raise ValueError(f"unknown fusion strategy {strategy!r}; valid forms: {STRATEGY_FORMS}")
 
 
 @dataclass(frozen=True)
