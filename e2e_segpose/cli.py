@@ -17,8 +17,8 @@ A run that fails leaves no empty ``--out`` folder behind.
 
 Threads: ``--threads N`` (before the subcommand) sets torch's intra-op threads; by default torch
 takes one per core, the fastest on a quiet machine. When other jobs share the cores, ``--threads 1``
-keeps a step within about 1.3x of its time alone, where the default becomes 2.7-3.4x slower
-(``tests/benchmarks/test_bench_threads.py``).
+keeps a step near its time alone, where the default slows down several times
+(``tests/benchmarks/test_bench_threads.py`` measures both).
 """
 
 from __future__ import annotations
