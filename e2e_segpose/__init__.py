@@ -32,7 +32,7 @@ The modules, bottom to top; each imports only modules of the lines before its ow
    ``trained`` -- a checkpoint paired with a dataset's objects;
    ``authors_data`` -- the authors' keypoint files in the BOP frames; ``self_check`` -- their
    candidates against the ground truth;
-7. ``estimate`` -- ``infer`` (the network once per batch) and ``score`` (every strategy on its output);
+7. ``estimate`` -- ``infer`` (the network once per batch) and ``estimate_all`` (every strategy on its output);
 8. ``evaluate`` -- model x dataset -> tables and timings; ``predict`` -- ``Predictor``;
 9. ``authors_eval`` -- the authors' released network on a BOP test split;
 10. ``train`` (the top-level ``train/`` folder) -- training modes and recipe files; no module above

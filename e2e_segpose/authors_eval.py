@@ -5,7 +5,7 @@
 :func:`~e2e_segpose.data.resize.resize_sample`), the network once
 (:func:`~e2e_segpose.estimate.infer`), then their fusion: one instance per class, ``B-10`` with
 their thresholds (:class:`~e2e_segpose.fusion.types.FusionConfig` defaults) and RANSAC-EPnP
-(:func:`~e2e_segpose.estimate.score`). It is :func:`e2e_segpose.evaluate.evaluate` with those
+(:func:`~e2e_segpose.estimate.estimate_all`). It is :func:`e2e_segpose.evaluate.evaluate` with those
 settings, so the estimates are scored as every evaluation scores them
 (:class:`~e2e_segpose.evaluate.Evaluation`: matching, REP-5px, ADD-0.1d with the symmetric
 metrics for the paper's symmetric objects, keypoint diagnostics). On the first images it also

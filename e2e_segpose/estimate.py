@@ -1,12 +1,12 @@
-"""Run the network, then score: images -> network output (once) -> poses of every fusion strategy.
+"""Run the network, then estimate: images -> network output (once) -> poses of every fusion strategy.
 
 - :func:`infer` runs the network once on a batch (timed) and moves its output to the CPU once;
-- :func:`score` runs instance detection once per fusion setting (timed) and then each strategy
+- :func:`estimate_all` runs instance detection once per fusion setting (timed) and then each strategy
   on the same instances (each timed apart): ``NF``, ``HC``, ``B-n`` and ``oracle`` select
   correspondences (:mod:`e2e_segpose.fusion.selection`) for RANSAC-EPnP
   (:mod:`e2e_segpose.fusion.ransac`); ``wpnp`` refines the ``B-n`` RANSAC poses with the
   weighted PnP (:mod:`e2e_segpose.wpnp`);
-- :func:`estimate_poses` is :func:`score` for one strategy and one setting: the poses alone.
+- :func:`estimate_poses` is :func:`estimate_all` for one strategy and one setting: the poses alone.
 
 This is the strategy dispatch: it sits above :mod:`e2e_segpose.fusion` and
 :mod:`e2e_segpose.wpnp`, and nothing below imports it. Arrays enter as NumPy or torch and are
@@ -39,7 +39,7 @@ from e2e_segpose.fusion.types import (
 from e2e_segpose.model import SegPoseNet, SegPoseOutput
 from e2e_segpose.wpnp import refine_estimates
 
-__all__ = ["Inference", "infer", "Estimates", "score", "estimate_poses"]
+__all__ = ["NetworkPass", "infer", "Estimates", "estimate_all", "estimate_poses"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -47,7 +47,7 @@ __all__ = ["Inference", "infer", "Estimates", "score", "estimate_poses"]
 
 
 @dataclass(frozen=True)
-class Inference:
+class NetworkPass:
     """The network's output for a batch, on the CPU.
 
     Attributes:
@@ -73,7 +73,7 @@ def _on_cpu(output: SegPoseOutput) -> SegPoseOutput:
     )
 
 
-def infer(network: SegPoseNet, images: torch.Tensor, device: torch.device | str) -> Inference:
+def infer(network: SegPoseNet, images: torch.Tensor, device: torch.device | str) -> NetworkPass:
     """Run ``network`` (on ``device``, in the mode it is in) once on ``images (B, 3, H, W)``.
 
     Raises:
@@ -90,16 +90,16 @@ def infer(network: SegPoseNet, images: torch.Tensor, device: torch.device | str)
         output = network(images)
         _synchronise(device)
         network_ms = 1000.0 * (time.perf_counter() - tic)
-    return Inference(output=_on_cpu(output), network_ms=network_ms)
+    return NetworkPass(output=_on_cpu(output), network_ms=network_ms)
 
 
 # --------------------------------------------------------------------------------------------
-# score: detection once, then every strategy
+# estimate_all: detection once, then every strategy
 
 
 @dataclass
 class Estimates:
-    """What :func:`score` found in a batch with one :class:`FusionConfig`.
+    """What :func:`estimate_all` found in a batch with one :class:`FusionConfig`.
 
     Attributes:
         instances: per image, the detected instances (shared by the strategies).
@@ -118,7 +118,7 @@ class Estimates:
     seconds: dict[str, float]
 
 
-def score(
+def estimate_all(
     output: SegPoseOutput,
     keypoints_3d: torch.Tensor | np.ndarray,
     camera_K: torch.Tensor | np.ndarray,
@@ -244,7 +244,7 @@ def estimate_poses(
 ) -> list[list[PoseEstimate]]:
     """Poses of all detected instances of a batch with one strategy (on the CPU, without gradients).
 
-    The arguments are :func:`score`'s, with one ``strategy`` and one ``config``.
+    The arguments are :func:`estimate_all`'s, with one ``strategy`` and one ``config``.
 
     Returns:
         Per image, a list of :class:`PoseEstimate`.
@@ -252,7 +252,7 @@ def estimate_poses(
     Raises:
         ValueError: bad shapes, an unknown strategy, or ``oracle`` without ``ground_truth``.
     """
-    [estimates] = score(
+    [estimates] = estimate_all(
         output,
         keypoints_3d,
         camera_K,

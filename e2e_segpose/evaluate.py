@@ -1,8 +1,8 @@
 """Model x dataset -> per-object REP-5px / ADD-0.1d tables for each fusion strategy, and timings.
 
 For every batch of test images (``batch_size``, default 1): resize them to the network input,
-run the network once (timed, :func:`e2e_segpose.estimate.infer`), then score its output
-(:func:`e2e_segpose.estimate.score`): detect the instances once per fusion setting (timed) and
+run the network once (timed, :func:`e2e_segpose.estimate.infer`), then estimate the poses
+(:func:`e2e_segpose.estimate.estimate_all`): detect the instances once per fusion setting (timed) and
 run each strategy on them (each timed apart; a batch's times are shared equally by its images).
 Several settings (e.g. two keypoint-confidence thresholds) are scored on the same
 network output. Estimates are matched to the ground-truth instances of the same object
@@ -33,7 +33,7 @@ from e2e_segpose.data.sample import Sample
 from e2e_segpose.data.targets import GridTargets, make_grid_targets
 from e2e_segpose.data.tensors import image_to_tensor
 from e2e_segpose.diagnostics import KeypointDiagnostics
-from e2e_segpose.estimate import Estimates, Inference, infer, score
+from e2e_segpose.estimate import Estimates, NetworkPass, estimate_all, infer
 from e2e_segpose.fusion.types import Correspondences, FusionConfig, PoseEstimate, parse_strategy
 from e2e_segpose.metrics import InstanceResult, evaluate_instance
 from e2e_segpose.model import SegPoseNet
@@ -96,7 +96,7 @@ class Evaluation:
     def add(
         self,
         samples: Sequence[Sample],
-        inference: Inference,
+        inference: NetworkPass,
         targets: Sequence[GridTargets | None],
         estimates: Estimates,
     ) -> None:
@@ -244,7 +244,7 @@ def evaluate(
         batch = [samples[i] for i in range(first, min(first + batch_size, len(samples)))]
         small = [resize_sample(sample, *input_size) for sample in batch]
         inference = infer(model, torch.stack([image_to_tensor(s.image) for s in small]), device)
-        scored = score(
+        scored = estimate_all(
             inference.output,
             keypoints_3d,
             np.stack([s.K for s in small]),

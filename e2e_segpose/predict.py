@@ -13,7 +13,7 @@ import torch
 
 from e2e_segpose.data.resize import resize_intrinsics
 from e2e_segpose.data.tensors import image_to_tensor
-from e2e_segpose.estimate import infer, score
+from e2e_segpose.estimate import estimate_all, infer
 from e2e_segpose.files import atomic_write_bytes
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import check_camera_matrix
@@ -166,7 +166,7 @@ class Predictor:
         truth = [TruthOutline(*item) for item in ground_truth]
         inference = infer(self.network, image_to_tensor(small)[None], self.device)
         output = inference.output
-        [scored] = score(
+        [scored] = estimate_all(
             output,
             self.keypoints_3d,
             K_small,

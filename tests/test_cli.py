@@ -286,13 +286,13 @@ def test_predict_passes_its_conf_threshold_to_the_fusion(trained, tiny_root, tmp
     import e2e_segpose.predict
 
     seen = []
-    real_score = e2e_segpose.predict.score
+    real_estimate_all = e2e_segpose.predict.estimate_all
 
     def spy(*args, configs, **kwargs):
         seen.extend(c.conf_threshold for c in configs)
-        return real_score(*args, configs=configs, **kwargs)
+        return real_estimate_all(*args, configs=configs, **kwargs)
 
-    monkeypatch.setattr(e2e_segpose.predict, "score", spy)
+    monkeypatch.setattr(e2e_segpose.predict, "estimate_all", spy)
     image = sorted((tiny_root / "train" / "000000" / "rgb").iterdir())[0]
     assert main(["predict", str(trained), str(image), "--out", str(tmp_path / "p"), "--conf-threshold", "0.2"]) == 0
     assert seen == [0.2]

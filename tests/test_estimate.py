@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from e2e_segpose.data.sample import Instance
-from e2e_segpose.estimate import estimate_poses, infer, score
+from e2e_segpose.estimate import estimate_all, estimate_poses, infer
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import project_points
 from e2e_segpose.model.output import SegPoseOutput
@@ -182,7 +182,7 @@ def test_argument_checks_name_the_argument(rng):
 
 
 # --------------------------------------------------------------------------------------------
-# score: one detection, every strategy, every setting
+# estimate_all: one detection, every strategy, every setting
 
 
 def test_score_gives_each_strategy_the_poses_estimate_poses_gives(rng):
@@ -190,7 +190,7 @@ def test_score_gives_each_strategy_the_poses_estimate_poses_gives(rng):
     out = scene.output()
     strategies = ["NF", "HC", "B-10", "oracle", "wpnp"]
     truth = [[(1, R, t)]]
-    [scored] = score(out, BOX[None], CAMERA, IMAGE_SIZE, strategies, ground_truth=truth)
+    [scored] = estimate_all(out, BOX[None], CAMERA, IMAGE_SIZE, strategies, ground_truth=truth)
     assert list(scored.poses) == list(scored.selections) == list(scored.seconds) == strategies
     assert scored.detection_seconds > 0 and all(s > 0 for s in scored.seconds.values())
     [[instance]] = scored.instances
@@ -203,9 +203,9 @@ def test_score_gives_each_strategy_the_poses_estimate_poses_gives(rng):
         assert selection.instance is instance  # every strategy works on the one detection
     assert len(scored.selections["wpnp"][0][0]) == len(scored.selections["B-10"][0][0])  # its B-10 start
     with pytest.raises(ValueError, match="strategies: duplicates"):
-        score(out, BOX[None], CAMERA, IMAGE_SIZE, ["B-10", "b-10"])
+        estimate_all(out, BOX[None], CAMERA, IMAGE_SIZE, ["B-10", "b-10"])
     with pytest.raises(ValueError, match="configs"):
-        score(out, BOX[None], CAMERA, IMAGE_SIZE, configs=[])
+        estimate_all(out, BOX[None], CAMERA, IMAGE_SIZE, configs=[])
 
 
 def test_settings_that_detect_alike_share_one_detection(rng):
@@ -214,7 +214,7 @@ def test_settings_that_detect_alike_share_one_detection(rng):
     out = scene.output()
     strict, default, loose = FusionConfig(conf_threshold=0.7), FusionConfig(), FusionConfig(class_threshold=0.1)
     configs = [strict, None, loose]
-    by_strict, by_default, by_loose = score(out, BOX[None], CAMERA, IMAGE_SIZE, ["B-10"], configs=configs)
+    by_strict, by_default, by_loose = estimate_all(out, BOX[None], CAMERA, IMAGE_SIZE, ["B-10"], configs=configs)
     assert by_strict.instances is by_default.instances and by_loose.instances is not by_default.instances
     assert by_strict.detection_seconds == by_default.detection_seconds
     assert by_strict.poses["B-10"] == [[]] and len(by_default.poses["B-10"][0]) == 1  # the threshold still applies

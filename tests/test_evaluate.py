@@ -84,13 +84,13 @@ def test_bop_rows_are_each_strategys_estimates_timed_per_image(tiny_root, tmp_pa
     dataset = BopDataset(tiny_root, "train")
     objects, samples = dataset.objects, [dataset[0], dataset[1]]
     scored = []
-    real_score = e2e_segpose.evaluate.score
+    real_score = e2e_segpose.evaluate.estimate_all
 
     def spy(*args, **kwargs):
         scored.append(real_score(*args, **kwargs))
         return scored[-1]
 
-    monkeypatch.setattr(e2e_segpose.evaluate, "score", spy)
+    monkeypatch.setattr(e2e_segpose.evaluate, "estimate_all", spy)
     configs = [FusionConfig(class_threshold=0.0, conf_threshold=0.0), FusionConfig(class_threshold=0.0)]
     strategies = ["NF", "B-10"]
     evaluations = evaluate(

@@ -18,8 +18,8 @@ from typing import Any
 
 import torch
 
+from e2e_segpose.model.blocks import ConvUnit
 from e2e_segpose.model.checkpoint import CHECKPOINT_FORMAT, check_state_dict, expected_shapes, read_weights_only
-from e2e_segpose.model.layers import ConvUnit
 from e2e_segpose.model.network import SegPoseNet
 
 __all__ = ["AUTHORS_NUM_KEYPOINTS", "authors_key_map", "load_authors_checkpoint"]

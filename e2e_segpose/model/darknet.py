@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from e2e_segpose.model.layers import ConvUnit, DarknetBlock, ResidualBlock, blocks_of
+from e2e_segpose.model.blocks import ConvUnit, DarknetBlock, ResidualBlock, blocks_of
 
 __all__ = ["EncoderSpec", "ENCODERS", "DarknetStage", "DarknetEncoder"]
 

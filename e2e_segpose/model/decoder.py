@@ -19,7 +19,7 @@ from collections.abc import Iterator
 import torch
 from torch import nn
 
-from e2e_segpose.model.layers import ConvUnit, DarknetBlock, blocks_of, conv_set
+from e2e_segpose.model.blocks import ConvUnit, DarknetBlock, blocks_of, conv_set
 
 __all__ = ["UpBlock", "DecoderStream"]
 

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from e2e_segpose.model.layers import LEAKY_SLOPE, ConvUnit
+from e2e_segpose.model.blocks import LEAKY_SLOPE, ConvUnit
 from e2e_segpose.model.winograd import winograd_conv3x3, winograd_weight
 
 __all__ = [

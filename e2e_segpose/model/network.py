@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from e2e_segpose.model.blocks import DarknetBlock
 from e2e_segpose.model.darknet import ENCODERS, DarknetEncoder, EncoderSpec
 from e2e_segpose.model.decoder import DecoderStream
 from e2e_segpose.model.inference import inference_copy
-from e2e_segpose.model.layers import DarknetBlock
 from e2e_segpose.model.output import SegPoseOutput
 
 __all__ = [

@@ -8,8 +8,8 @@ import torch.nn.functional as F
 
 from e2e_segpose.estimate import infer
 from e2e_segpose.model import SegPoseNet
+from e2e_segpose.model.blocks import ConvUnit
 from e2e_segpose.model.inference import WINOGRAD_MIN_PIXELS, InferenceConv, fold_batchnorm, inference_copy
-from e2e_segpose.model.layers import ConvUnit
 
 
 def randomise(network: torch.nn.Module, seed: int) -> torch.nn.Module:
