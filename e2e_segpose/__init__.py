@@ -26,7 +26,8 @@ The modules, bottom to top; each imports only modules of the lines before its ow
    checkpoints (``Checkpoint``);
 5. ``data`` -- BOP reading and writing, synthetic scenes, rendering, augmentation, grid targets;
    ``losses`` -- the training losses; ``metrics`` -- REP, ADD, ADD-S, per-object tables;
-   ``fusion`` -- output -> instances -> correspondences (NF, HC, B-n, oracle) -> RANSAC-EPnP;
+   ``fusion`` -- the strategy registry (``fusion.strategies``), output -> instances -> correspondences
+   -> RANSAC-EPnP;
 6. ``wpnp`` -- the ``wpnp`` strategy (RANSAC poses refined by the weighted PnP);
    ``diagnostics`` -- keypoint errors; ``visualize`` -- the paper's Fig. 3 rows;
    ``trained`` -- a checkpoint paired with a dataset's objects;
@@ -35,9 +36,12 @@ The modules, bottom to top; each imports only modules of the lines before its ow
 7. ``estimate`` -- ``infer`` (the network once per batch) and ``estimate_all`` (every strategy on its output);
 8. ``evaluate`` -- model x dataset -> tables and timings; ``predict`` -- ``Predictor``;
 9. ``authors_eval`` -- the authors' released network on a BOP test split;
-10. ``train`` (the top-level ``train/`` folder) -- training modes and recipe files; no module above
+10. ``reports`` -- an evaluation's tables and BOP'19 files, and the reports of ``eval``, ``compare``,
+   ``demo`` and ``eval-authors``;
+11. ``train`` (the top-level ``train/`` folder) -- training modes and recipe files; no module above
    imports it at import time;
-11. ``commands`` -- the ``segpose`` subcommands, one module each; 12. ``cli`` -- the ``segpose`` command line.
+12. ``commands`` -- the ``segpose`` subcommands, one module each (arguments parsed, then a call);
+13. ``cli`` -- the ``segpose`` command line.
 
 Conventions, shared by every module:
 

@@ -143,3 +143,14 @@ def test_the_public_names_import_from_the_package():
     assert sorted(e2e_segpose.__all__) == sorted(e2e_segpose._EXPORTS)
     for name in e2e_segpose.__all__:
         assert getattr(e2e_segpose, name).__name__ == name
+
+
+def test_strategies_are_told_apart_by_their_registry_entry_in_the_package():
+    """Stage 2 and the dispatch read ``Strategy.spec`` (``fusion.strategies``), never compare ``.kind`` to a name."""
+    for module, path in SOURCES.items():
+        if not module.startswith("e2e_segpose.") or _part(module) in ("layers", "train", "data"):  # data: meshes
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Compare) and isinstance(node.left, ast.Attribute) and node.left.attr == "kind":
+                named = [c for c in node.comparators if isinstance(c, (ast.Constant, ast.Tuple))]
+                assert not named, f"{module}:{node.lineno} compares a strategy's kind to a name"
