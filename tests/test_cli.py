@@ -246,6 +246,9 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     # a given fine-tuned checkpoint is evaluated as it is: no second fine-tuning, its own log
     shipped = tmp_path / "cmp" / "finetune" / "checkpoint.pt"
     again = tmp_path / "again.md"
+    from e2e_segpose.reports.comparison import ablation_block, with_ablation_block
+
+    again.write_text(with_ablation_block("an old page\n", "## Ablation\n\n| kept |\n"))  # compare keeps it
     args = ["compare", "--baseline", str(trained), "--finetuned", str(shipped), "--data", str(tiny_root)]
     args += ["--split", "train", "--out", str(tmp_path / "cmp2"), "--results", str(again), "--conf-threshold", "0"]
     assert main(args) == 0
@@ -253,6 +256,7 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     rerun = again.read_text()
     assert f"fine-tuned checkpoint `{shipped}`" in rerun and "| fine-tuned | wpnp |" in rerun
     assert table_rows(rerun) == table_rows(text)
+    assert ablation_block(rerun) == "## Ablation\n\n| kept |\n" and "an old page" not in rerun
 
 
 def table_rows(text: str) -> list[str]:
@@ -375,3 +379,13 @@ def test_a_second_predict_into_one_out_removes_the_first_ones_figures_only(train
     assert sorted(p.name for p in out.iterdir()) == sorted(["notes.txt", "poses.json", f"{second.stem}_fig3.png"])
     assert list(json.loads((out / "poses.json").read_text())) == [second.name]
     assert "removed the 1 figure of the previous predict" in capsys.readouterr().out
+
+
+def test_the_ablation_block_of_a_results_page_survives_a_rewrite(tmp_path):
+    from e2e_segpose.reports.comparison import ABLATION_MARKERS, ablation_block, with_ablation_block
+
+    page = with_ablation_block("# Baseline vs end-to-end fine-tuning\n\ntable\n", "## Ablation\n\n| a |\n")
+    assert page.count(ABLATION_MARKERS[0]) == 1 and ablation_block(page) == "## Ablation\n\n| a |\n"
+    again = with_ablation_block(page.replace("table", "new table"), "## Ablation\n\n| b |\n")
+    assert "new table" in again and "| a |" not in again and ablation_block(again) == "## Ablation\n\n| b |\n"
+    assert ablation_block("no block here") is None

@@ -7,9 +7,9 @@ and ``wpnp`` with its default robust kernel, and every fine-tuned checkpoint giv
 posed instances, the median estimated-over-true depth, and the instances gained and lost by
 ADD-0.1d against the baseline's ``B-10`` on the same ground-truth instances, with McNemar's
 exact p. Writes ``OUT/e2e_ablation.csv`` and ``.md``; with ``--results FILE`` the table also
-replaces the block between ``<!-- ablation:begin -->`` and ``<!-- ablation:end -->`` of that file
-(appended when it has none), so ``segpose compare``'s report and the ablation share
-``docs/results.md``::
+replaces the ablation block of that file (``e2e_segpose.reports.comparison.ABLATION_MARKERS``;
+appended when it has none), which ``segpose compare`` keeps when it rewrites the page, so both
+share ``docs/results.md``::
 
     OMP_NUM_THREADS=1 python tools/e2e_ablation.py --baseline demo_out/train/checkpoint.pt \\
         --data demo_out/data --run "today's recipe=runs/ft_short_l2/checkpoint.pt" \\
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import re
 import shlex
 import sys
 from pathlib import Path
@@ -33,9 +32,8 @@ from e2e_segpose.evaluate import StrategyResults, evaluate
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
 from e2e_segpose.model import load_checkpoint
+from e2e_segpose.reports.comparison import with_ablation_block
 from e2e_segpose.trained import load_trained
-
-BEGIN, END = "<!-- ablation:begin -->", "<!-- ablation:end -->"
 
 
 def _scored(checkpoint: str, dataset: BopDataset, configs: list[FusionConfig], batch_size: int) -> list[dict]:
@@ -75,13 +73,6 @@ def _training(checkpoint: str) -> str:
     """The fine-tuning recipe's name and the epochs its history holds."""
     ckpt = load_checkpoint(checkpoint)
     return f"{ckpt.recipe.name}, {len(ckpt.history)} epochs"
-
-
-def _with_block(text: str, block: str) -> str:
-    """``text`` with its ablation block replaced by ``block`` (appended when it has none)."""
-    wrapped = f"{BEGIN}\n{block.strip()}\n{END}\n"
-    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END) + r"\n?", re.S)
-    return pattern.sub(lambda _: wrapped, text) if pattern.search(text) else text.rstrip() + "\n\n" + wrapped
 
 
 def main() -> None:
@@ -138,7 +129,7 @@ def main() -> None:
     (out / "e2e_ablation.md").write_text(block)
     if args.results is not None:
         results = Path(args.results)
-        results.write_text(_with_block(results.read_text() if results.exists() else "", block))
+        results.write_text(with_ablation_block(results.read_text() if results.exists() else "", block))
     print(block)
 
 

@@ -9,6 +9,7 @@ command and recipe that produced them (``segpose compare``, ``docs/results.md``)
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -163,5 +164,28 @@ def write_comparison(path: str | Path, comparison: Comparison, history: list[dic
         + recipe_text
     )
     path = Path(path)
+    kept = ablation_block(path.read_text()) if path.is_file() else None
+    if kept is not None:
+        text = with_ablation_block(text, kept)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, text.encode())
+
+
+ABLATION_MARKERS = ("<!-- ablation:begin -->", "<!-- ablation:end -->")
+"""The comments around the ablation table of a results page (``tools/e2e_ablation.py`` writes it;
+:func:`write_comparison` keeps it when it rewrites the page)."""
+_ABLATION = re.compile(re.escape(ABLATION_MARKERS[0]) + r"\n(.*?)" + re.escape(ABLATION_MARKERS[1]) + r"\n?", re.S)
+
+
+def ablation_block(text: str) -> str | None:
+    """The ablation table between the :data:`ABLATION_MARKERS` of ``text``, ``None`` without one."""
+    found = _ABLATION.search(text)
+    return None if found is None else found.group(1)
+
+
+def with_ablation_block(text: str, block: str) -> str:
+    """``text`` with its ablation block replaced by ``block``, or ``block`` appended (marked) when it has none."""
+    wrapped = f"{ABLATION_MARKERS[0]}\n{block.strip()}\n{ABLATION_MARKERS[1]}\n"
+    if _ABLATION.search(text):
+        return _ABLATION.sub(lambda _: wrapped, text)
+    return text.rstrip() + "\n\n" + wrapped
