@@ -11,7 +11,7 @@
 This is the strategy dispatch: it sits above :mod:`e2e_segpose.fusion` and
 :mod:`e2e_segpose.wpnp`, and nothing below imports it. Arrays enter as NumPy or torch and are
 checked and turned into float64 CPU tensors once; the fusion runs on the CPU without gradients
-(:func:`e2e_segpose.fusion.selection.correspondences` is the differentiable path).
+(the fusion's stages themselves keep the autograd graph of the network output they are given).
 """
 
 from __future__ import annotations

@@ -128,9 +128,13 @@ def correspondences(
     ground_truth_2d: Sequence[Sequence[tuple[int, torch.Tensor | np.ndarray]]] | None = None,
     config: FusionConfig | None = None,
 ) -> list[list[Correspondences]]:
-    """Stages 1 and 2 on a batch: per image, the correspondences of every detected instance.
+    """Stages 1 and 2 on a batch in one call: per image, the correspondences of every detected instance.
 
-    Keeps the output's device and autograd graph (for the end-to-end mode).
+    The one-call form of :func:`~e2e_segpose.fusion.instances.detect_instances` and
+    :func:`image_correspondences` for a whole batch (the fusion benchmark times it). It keeps the
+    output's device and autograd graph, so the correspondences are differentiable w.r.t. the
+    network output; the estimation (:mod:`e2e_segpose.estimate`) and the end-to-end fine-tuning
+    call the two stages themselves.
 
     Args:
         output: network output for ``B`` images with ``K`` object classes and ``N`` keypoints.
