@@ -47,7 +47,7 @@ demo-network: $(STAMP)
 # Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md,
 # at the authors' keypoint-confidence threshold (COMPARE_CONF=0 relaxes it). With the shipped
 # fine-tuned network (FINETUNED) it is evaluated as it is (minutes); without it, `segpose compare`
-# fine-tunes with train/recipes/e2e_demo.toml first (hours on a CPU: make compare-network).
+# first fine-tunes for 6000 samples with train/recipes/e2e_demo.toml.
 COMPARE_CONF ?=
 FINETUNED ?= train/pretrained/demo_e2e.pt
 
@@ -56,12 +56,12 @@ compare: $(STAMP)
 		--out $(DEMO_OUT)/compare $(if $(COMPARE_CONF),--conf-threshold $(COMPARE_CONF)) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
 
 # Reproduces train/pretrained/demo_e2e.pt: the demo checkpoint fine-tuned end to end with
-# train/recipes/e2e_demo.toml (60,000 samples; resumable: re-run the same command).
+# train/recipes/e2e_demo_full.toml (60,000 samples; resumable: re-run the same command).
 COMPARE_NET_OUT ?= compare_network
 
 compare-network: $(STAMP)
 	test -f $(DEMO_OUT)/train/checkpoint.pt || $(MAKE) demo
-	$(BIN)/segpose --threads 1 finetune $(DEMO_OUT)/train/checkpoint.pt e2e_demo --data $(DEMO_OUT)/data \
+	$(BIN)/segpose --threads 1 finetune $(DEMO_OUT)/train/checkpoint.pt e2e_demo_full --data $(DEMO_OUT)/data \
 		--out $(COMPARE_NET_OUT) --resume
 	$(BIN)/segpose export $(COMPARE_NET_OUT)/checkpoint.pt $(COMPARE_NET_OUT)/demo_e2e.pt
 
