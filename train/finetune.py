@@ -62,6 +62,7 @@ from e2e_segpose.train.baseline import (
     training_run,
 )
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, training_split
+from e2e_segpose.train.distributed import refuse_launch
 from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import load_recipe, recipe_path
 from e2e_segpose.trained import match_objects
@@ -314,9 +315,9 @@ def finetune(
     resume: bool = False,
     device: str | None = None,
 ) -> list[dict[str, float]]:
-    """Fine-tune a baseline checkpoint end to end; writes what baseline training writes."""
+    """Fine-tune a baseline checkpoint end to end; writes what baseline training writes (nothing when refused)."""
+    refuse_launch(f"finetune {recipe.name}")
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(recipe.seed)
     base = load_checkpoint(checkpoint)
     network = base.network
@@ -363,5 +364,6 @@ def finetune(
         camera=first_camera(samples),
         base_checkpoint=str(checkpoint),
     )
+    out_dir.mkdir(parents=True, exist_ok=True)
     run = training_run(start, out_dir, title=f"finetune {recipe.name}")
     return fit(run, epoch_loader(dataset, recipe), step, resume=resume)
