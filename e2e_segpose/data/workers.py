@@ -8,6 +8,12 @@ SIGINT, so only the parent sees it and stops its workers, and makes the worker d
 and printing ``BrokenPipeError`` when it tries to send its result. A worker gets SIGINT from its
 start, before it runs :func:`quiet_worker`, unless its parent starts it inside
 :func:`starting_workers` (as CPython starts its resource tracker).
+
+CPython's resource tracker (``multiprocessing.resource_tracker``), which a process starts with its
+first ``spawn`` pool (or lock), unblocks SIGINT and SIGTERM in the thread that starts it. Started
+inside :func:`starting_workers`, it would let the workers started after it take a Ctrl-C while
+they import their modules, and a worker that dies before it has read its start-up data leaves its
+parent waiting forever to write it. :func:`starting_workers` therefore starts the tracker first.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from multiprocessing import resource_tracker
 from typing import Any
 
 __all__ = ["quiet_worker", "starting_workers"]
@@ -61,7 +68,12 @@ def starting_workers() -> Iterator[None]:
     taken meanwhile by another thread is only recorded (in the main thread the Python handler is
     swapped for a recorder), not raised in whatever code runs then (a fork hook would swallow it);
     on leaving, it is delivered as if it came just after: ``KeyboardInterrupt`` by default.
+
+    The resource tracker is started (if it does not run) before SIGINT is blocked: starting it
+    unblocks SIGINT, which would let the workers started afterwards be killed by a Ctrl-C.
     """
+    if _MASKABLE:  # POSIX, where the tracker runs
+        resource_tracker.ensure_running()  # unblocks SIGINT and SIGTERM when it starts the tracker
     received: list[int] = []
     recording = threading.current_thread() is threading.main_thread()  # only it may set handlers
     if recording:

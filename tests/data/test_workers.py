@@ -10,8 +10,9 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
-from processes import alive
+from processes import alive, children, ctrl_c_after
 
 from e2e_segpose.data.workers import starting_workers
 
@@ -79,3 +80,60 @@ def test_ctrl_c_while_starting_workers_is_raised_once_they_have_started(ctrl_c_t
         steps.append("not reached")
     assert steps == ["started"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+MASK_WHILE_STARTING = """
+import multiprocessing, signal
+from e2e_segpose.data.workers import starting_workers
+
+with starting_workers():
+    multiprocessing.get_context("spawn").Lock()  # the first spawn lock of a process starts the resource tracker
+    print(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="no POSIX signal masks")
+def test_ctrl_c_stays_blocked_while_the_first_pool_starts_the_resource_tracker():
+    """Started inside, CPython's resource tracker would unblock SIGINT for the workers started after it."""
+    done = subprocess.run([sys.executable, "-c", MASK_WHILE_STARTING], cwd=REPO_ROOT, capture_output=True, text=True)
+    assert (done.returncode, done.stdout) == (0, "True\n"), done.stderr
+
+
+SYNTH = ["synth", "--n", "1000", "--width", "64", "--height", "48", "--workers", "2", "--quiet"]
+"""Long enough (the images) that every delay below falls inside the run, even on a fast machine."""
+
+CTRL_C_WINDOW = (0.0, 6.0)
+"""Seconds after the pool starts (its first process, multiprocessing's resource tracker, appears): on a
+loaded 2-core machine the two workers start one after the other (each imports torch) for about 8 s;
+on a faster one the window reaches the rendering."""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_at_random_moments_of_the_pool_start_always_ends_synth_with_one_line(tmp_path):
+    """Ctrl-C to a real ``segpose synth --workers 2`` at seeded random moments from the start of its pool
+    (one in each third of the window: the start of either worker, or the rendering) ends it every time:
+    exit 130, one line, no process left."""
+    lo, hi = CTRL_C_WINDOW
+    edges = np.linspace(lo, hi, 4)
+    delays = np.random.default_rng(25).uniform(edges[:-1], edges[1:])
+    failures = []
+    for i, delay in enumerate(delays):
+        command = [sys.executable, "-m", "e2e_segpose.cli", *SYNTH, "--out", str(tmp_path / f"run{i}")]
+        ended = ctrl_c_after(command, float(delay), cwd=REPO_ROOT, after=lambda proc: bool(children(proc.pid)))
+        assert ended.signalled, f"ended before {delay:.2f} s"
+        deadline = time.monotonic() + 5
+        while any(alive(pid) for pid in ended.processes) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = sorted(pid for pid in ended.processes if alive(pid))
+        if ended.returncode is None:
+            failures.append(f"{delay:.2f} s: still running 60 s later; stderr: {ended.stderr[-400:]!r}")
+        elif (ended.returncode, ended.stderr, left) != (
+            130,
+            "segpose synth: interrupted; re-run the same command to resume\n",
+            [],
+        ):
+            failures.append(
+                f"{delay:.2f} s: exit {ended.returncode}, processes left {left}, stderr {ended.stderr[-400:]!r}"
+            )
+    assert not failures, "\n".join(failures)
