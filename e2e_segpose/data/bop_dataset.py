@@ -18,6 +18,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from e2e_segpose.data.bop_files import read_json
 from e2e_segpose.data.bop_models import model_diameters, read_models
@@ -47,6 +48,11 @@ def _read_targets(path: Path) -> set[tuple[int, int]]:
     return {(int(d["scene_id"]), int(d["im_id"])) for d in data}
 
 
+def _rgb_path(rec: ImageRecord) -> Path:
+    """The rgb file of an image record."""
+    return rec.scene_dir / "rgb" / rec.rgb_name
+
+
 class BopDataset(Sequence[Sample]):
     """The images of one BOP split as a sequence of :class:`Sample`, sorted by ``(scene_id, im_id)``.
 
@@ -67,7 +73,9 @@ class BopDataset(Sequence[Sample]):
 
     Without ``scene_gt_info.json`` instances get ``visib_fract = 1.0`` (unknown). When the models
     folder has a ``models_info.json``, every annotated translation is checked against its object's
-    diameter and the camera (:func:`~e2e_segpose.data.units.check_instance_sizes`).
+    diameter and the camera (:func:`~e2e_segpose.data.units.check_instance_sizes`). Every image of
+    a split has one size: an rgb of another size than the split's first image is refused when it
+    is read, and each mask is checked against its rgb.
     """
 
     def __init__(
@@ -101,6 +109,7 @@ class BopDataset(Sequence[Sample]):
         if models_info.is_file():
             check_instance_sizes(records, model_diameters(models_info.parent))
         self._records = records
+        self._shape: tuple[int, int] | None = None  # (H, W) of the first image, once one is read
 
     @cached_property
     def objects(self) -> list[ObjectModel]:
@@ -133,7 +142,7 @@ class BopDataset(Sequence[Sample]):
         return self._load(self._records[int(index)])
 
     def _load(self, rec: ImageRecord) -> Sample:
-        image = read_image(rec.scene_dir / "rgb" / rec.rgb_name)
+        image = self._read_rgb(rec)
         instances = [
             Instance(
                 obj_id=gt.obj_id,
@@ -148,6 +157,34 @@ class BopDataset(Sequence[Sample]):
             if (self.obj_ids is None or gt.obj_id in self.obj_ids) and gt.visib_fract >= self.min_visib_fract
         ]
         return Sample(image=image, K=rec.K.copy(), instances=instances, scene_id=rec.scene_id, im_id=rec.im_id)
+
+    def _read_rgb(self, rec: ImageRecord) -> np.ndarray:
+        """The rgb of ``rec``, checked to have the size of the split's first image.
+
+        The first image's size comes from its header; while that cannot be read (the first image's
+        own error is raised when it is read), the others are not checked.
+
+        Raises:
+            ValueError: the rgb has another size (the message names both files and sizes).
+        """
+        image = read_image(_rgb_path(rec))
+        first = self._records[0]
+        if self._shape is None:
+            if rec is first:
+                self._shape = image.shape[:2]
+            else:
+                try:
+                    with Image.open(_rgb_path(first)) as header:
+                        self._shape = header.height, header.width
+                except (OSError, ValueError):
+                    return image
+        if image.shape[:2] != self._shape:
+            (h, w), (first_h, first_w) = image.shape[:2], self._shape
+            raise ValueError(
+                f"rgb {_rgb_path(rec)} is {w}x{h} (width x height), but the split's first image {_rgb_path(first)} "
+                f"is {first_w}x{first_h}: every image of a split has one size"
+            )
+        return image
 
 
 def write_split(split_dir: str | Path, samples: Iterable[Sample], image_format: str = "png") -> None:

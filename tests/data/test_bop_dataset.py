@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -193,6 +194,25 @@ def test_bad_masks_name_the_file(lmo):
     (masks / "000003_000001.png").unlink()
     with pytest.raises(FileNotFoundError, match="000003_000001.png"):
         BopDataset(root, "test")[0]
+
+
+def test_an_rgb_of_another_size_than_the_split_is_named_not_its_masks(tmp_path, rng):
+    """One 640x480 rgb in a 320x240 split (its masks 320x240, as the split's): the error names that rgb,
+    its size and the split's, whether or not the first image was read before."""
+    write_split(tmp_path / "train", [_random_sample(rng, 0, i, [1], size=(240, 320)) for i in range(3)])
+    rgb = tmp_path / "train" / "000000" / "rgb"
+    assert cv2.imwrite(str(rgb / "000001.png"), np.zeros((480, 640, 3), np.uint8))
+    message = (
+        f"rgb {rgb / '000001.png'} is 640x480 (width x height), but the split's first image {rgb / '000000.png'} "
+        "is 320x240: every image of a split has one size"
+    )
+    for read_before in ([], [0]):
+        ds = BopDataset(tmp_path, "train")
+        for i in read_before:
+            assert ds[i].size == (320, 240)
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            ds[1]
+        assert ds[2].size == (320, 240)
 
 
 def test_missing_split_and_empty_split(tmp_path):

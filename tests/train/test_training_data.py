@@ -6,6 +6,8 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
 from e2e_segpose.cli import main
@@ -58,6 +60,18 @@ def test_synth_defaults_and_recipes_that_do_not_fit_name_the_synth_flags(copy_ro
     assert "are 128x96" in err and "segpose synth --split train --width 320 --height 240" in err
     err = _train(Path("lmo"), copy_root, tmp_path / "out", capsys)  # no train_pbr split
     assert "split 'train_pbr'" in err and "splits present: train" in err and "segpose synth --split train_pbr" in err
+
+
+def test_an_rgb_of_another_size_is_named_with_its_size_and_the_splits(copy_root, tmp_path, tiny_recipe_file, capsys):
+    rgb = sorted(_scenes(copy_root)[0].glob("rgb/*"))[-1]  # not the first image, which the recipe check reads
+    assert cv2.imwrite(str(rgb), np.zeros((192, 256, 3), np.uint8))
+    err = _train(tiny_recipe_file(tmp_path / "r.toml"), copy_root, tmp_path / "out", capsys)
+    [line] = [line for line in err.replace("\r", "\n").splitlines() if "error" in line]  # not progress bars
+    first = sorted(rgb.parent.iterdir())[0]
+    assert line == (
+        f"segpose train: error: rgb {rgb} is 256x192 (width x height), but the split's first image {first} is "
+        "128x96: every image of a split has one size"
+    )
 
 
 def test_annotations_without_a_model_are_reported_once_per_id(copy_root, tiny_recipe):
