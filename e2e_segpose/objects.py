@@ -17,9 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
+from e2e_segpose.interrupts import deferred_sigint
 from e2e_segpose.symmetry import Symmetry, SymmetryAxis
+
+with deferred_sigint():  # trimesh's optional imports catch BaseException: a Ctrl-C there would be lost
+    import trimesh
 
 __all__ = ["ObjectModel", "bbox_corners", "mesh_diameter", "DEFAULT_NUM_POINTS"]
 

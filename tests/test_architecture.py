@@ -12,7 +12,7 @@ FOLDERS = {"e2e_segpose": "e2e_segpose", "layers": "e2e_segpose.layers", "train"
 
 LEVELS = [
     {"layers"},
-    {"geometry", "symmetry", "recipe", "files", "device", "frame_alignment"},
+    {"geometry", "symmetry", "recipe", "files", "device", "interrupts", "frame_alignment"},
     {"objects", "bop_results"},
     {"model"},
     {"data", "losses", "metrics", "fusion"},

@@ -22,10 +22,13 @@ from functools import lru_cache
 from typing import Callable
 
 import numpy as np
-import trimesh
 
+from e2e_segpose.interrupts import deferred_sigint
 from e2e_segpose.objects import DEFAULT_NUM_POINTS, ObjectModel
 from e2e_segpose.symmetry import SymmetryAxis
+
+with deferred_sigint():  # trimesh's optional imports catch BaseException: a Ctrl-C there would be lost
+    import trimesh
 
 __all__ = ["EMBEDDED_OBJECTS", "embedded_objects"]
 

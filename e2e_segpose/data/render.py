@@ -41,7 +41,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
 
 
 def _select_gl_platform() -> str:
@@ -62,7 +61,11 @@ from e2e_segpose.data.atlas import Placement, Tile, atlas_pages, page_size  # no
 from e2e_segpose.data.bop_scene import mask_bbox  # noqa: E402
 from e2e_segpose.data.checks import check_intrinsics, check_pose  # noqa: E402
 from e2e_segpose.geometry import intrinsics_matrix, pose_matrix, project, transform_points  # noqa: E402
+from e2e_segpose.interrupts import deferred_sigint  # noqa: E402
 from e2e_segpose.objects import ObjectModel  # noqa: E402
+
+with deferred_sigint():  # trimesh's optional imports catch BaseException: a Ctrl-C there would be lost
+    import trimesh
 
 __all__ = ["GL_PLATFORM", "Lighting", "Rendering", "Silhouette", "Renderer", "ObjectPose"]
 

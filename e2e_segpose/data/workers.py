@@ -23,11 +23,11 @@ import multiprocessing
 import os
 import signal
 import sys
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from multiprocessing import resource_tracker
-from typing import Any
+
+from e2e_segpose.interrupts import deferred_sigint
 
 __all__ = ["quiet_worker", "starting_workers"]
 
@@ -74,27 +74,10 @@ def starting_workers() -> Iterator[None]:
     """
     if _MASKABLE:  # POSIX, where the tracker runs
         resource_tracker.ensure_running()  # unblocks SIGINT and SIGTERM when it starts the tracker
-    received: list[int] = []
-    recording = threading.current_thread() is threading.main_thread()  # only it may set handlers
-    if recording:
-        handler = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if _MASKABLE else None
-    try:
-        yield
-    finally:
+    with deferred_sigint():
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if _MASKABLE else None
         try:
+            yield
+        finally:
             if mask is not None:
                 signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held-back SIGINT reaches the recorder
-        finally:
-            if recording:
-                signal.signal(signal.SIGINT, signal.SIG_DFL if handler is None else handler)
-    if received:
-        _deliver_sigint(handler)
-
-
-def _deliver_sigint(handler: Any) -> None:
-    """Act on a recorded SIGINT as ``handler`` (what ``signal.signal`` returned) would have."""
-    if callable(handler):
-        handler(signal.SIGINT, None)  # Python's default_int_handler raises KeyboardInterrupt
-    elif handler != signal.SIG_IGN:
-        signal.raise_signal(signal.SIGINT)  # the default action (None: a handler set outside Python)
