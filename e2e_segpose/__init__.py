@@ -19,7 +19,8 @@ The modules, bottom to top; each imports only modules of the lines before its ow
 2. ``geometry`` -- projections (from ``layers``), camera and pose matrices, random rotations;
    ``symmetry`` -- continuous symmetries and canonical poses; ``recipe`` -- training recipes;
    ``files`` -- atomic file writes (with the user's umask), the run-folder lock; ``device`` --
-   where to run; ``frame_alignment`` -- the rigid transform between two samplings of a surface;
+   where to run; ``interrupts`` -- Ctrl-C held back through code that would swallow it;
+   ``frame_alignment`` -- the rigid transform between two samplings of a surface;
 3. ``objects`` -- ``ObjectModel``: mesh, surface points, keypoints, diameter, symmetry;
    ``bop_results`` -- BOP'19 results files;
 4. ``model`` -- ``SegPoseNet``, its output ``SegPoseOutput``, the authors' and this project's
