@@ -108,19 +108,26 @@ loaded 2-core machine the two workers start one after the other (each imports to
 on a faster one the window reaches the rendering."""
 
 
+RUN_WINDOW = (1.0, 11.0)
+"""Seconds after the command starts: its imports (trimesh's among them, which would swallow a Ctrl-C
+without :func:`e2e_segpose.interrupts.deferred_sigint`), the pool's start and the rendering."""
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_ctrl_c_at_random_moments_of_the_pool_start_always_ends_synth_with_one_line(tmp_path):
+@pytest.mark.parametrize("window", ["pool start", "whole run"])
+def test_ctrl_c_at_random_moments_of_the_pool_start_always_ends_synth_with_one_line(tmp_path, window):
     """Ctrl-C to a real ``segpose synth --workers 2`` at seeded random moments from the start of its pool
     (one in each third of the window: the start of either worker, or the rendering) ends it every time:
     exit 130, one line, no process left."""
-    lo, hi = CTRL_C_WINDOW
+    lo, hi = CTRL_C_WINDOW if window == "pool start" else RUN_WINDOW
     edges = np.linspace(lo, hi, 4)
     delays = np.random.default_rng(25).uniform(edges[:-1], edges[1:])
+    after = (lambda proc: bool(children(proc.pid))) if window == "pool start" else None
     failures = []
     for i, delay in enumerate(delays):
         command = [sys.executable, "-m", "e2e_segpose.cli", *SYNTH, "--out", str(tmp_path / f"run{i}")]
-        ended = ctrl_c_after(command, float(delay), cwd=REPO_ROOT, after=lambda proc: bool(children(proc.pid)))
+        ended = ctrl_c_after(command, float(delay), cwd=REPO_ROOT, after=after)
         assert ended.signalled, f"ended before {delay:.2f} s"
         deadline = time.monotonic() + 5
         while any(alive(pid) for pid in ended.processes) and time.monotonic() < deadline:
