@@ -28,10 +28,11 @@ from pathlib import Path
 
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.checks import SizeCheckedSamples
-from e2e_segpose.evaluate import StrategyResults, evaluate
+from e2e_segpose.evaluate import StrategyResults
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
 from e2e_segpose.model import load_checkpoint
+from e2e_segpose.reports.checkpoint_eval import evaluate_trained
 from e2e_segpose.reports.comparison import with_ablation_block
 from e2e_segpose.trained import load_trained
 
@@ -39,15 +40,9 @@ from e2e_segpose.trained import load_trained
 def _scored(checkpoint: str, dataset: BopDataset, configs: list[FusionConfig], batch_size: int) -> list[dict]:
     """``{strategy: StrategyResults}`` per config for ``checkpoint`` on ``dataset`` (B-10 and wpnp)."""
     trained = load_trained(checkpoint, dataset.objects, device="cpu")
-    evaluations = evaluate(
-        trained.network,
-        SizeCheckedSamples(dataset, trained.recipe.data.image_size),
-        trained.objects,
-        input_size=trained.recipe.data.input_size,
-        strategies=["B-10", "wpnp"],
-        configs=configs,
-        canonical_symmetric=trained.recipe.data.canonical_symmetric,
-        batch_size=batch_size,
+    samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size)
+    evaluations = evaluate_trained(
+        trained, samples, strategies=["B-10", "wpnp"], configs=configs, batch_size=batch_size
     )
     return [evaluation.strategies for evaluation in evaluations]
 

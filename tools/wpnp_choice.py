@@ -27,9 +27,9 @@ import torch
 
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.checks import SizeCheckedSamples
-from e2e_segpose.evaluate import evaluate
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
+from e2e_segpose.reports.checkpoint_eval import evaluate_trained
 from e2e_segpose.trained import load_trained
 
 GRID = (
@@ -57,15 +57,9 @@ def main() -> None:
     base = FusionConfig()
     fields = ("wpnp_kernel", "wpnp_threshold", "wpnp_adaptive", "wpnp_min_confidence", "wpnp_top", "wpnp_weight_power")
     configs = [replace(base, **dict(zip(fields, row))) for row in GRID]
-    evaluations = evaluate(
-        trained.network,
-        SizeCheckedSamples(dataset, trained.recipe.data.image_size),
-        trained.objects,
-        input_size=trained.recipe.data.input_size,
-        strategies=["B-10", "wpnp"],
-        configs=configs,
-        canonical_symmetric=trained.recipe.data.canonical_symmetric,
-        batch_size=args.batch_size,
+    samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size)
+    evaluations = evaluate_trained(
+        trained, samples, strategies=["B-10", "wpnp"], configs=configs, batch_size=args.batch_size
     )
     rows = []
     for (kind, threshold, adaptive, floor, top, power), evaluation in zip(GRID, evaluations):
