@@ -389,3 +389,23 @@ def test_the_ablation_block_of_a_results_page_survives_a_rewrite(tmp_path):
     again = with_ablation_block(page.replace("table", "new table"), "## Ablation\n\n| b |\n")
     assert "new table" in again and "| a |" not in again and ablation_block(again) == "## Ablation\n\n| b |\n"
     assert ablation_block("no block here") is None
+
+
+def test_finetune_seed_and_epochs_override_the_recipe(tmp_path, monkeypatch):
+    """`--seed` and `--epochs` reach the training as the recipe's values (saved with it beside the checkpoint)."""
+    import e2e_segpose.train.finetune
+
+    seen = {}
+
+    def capture(checkpoint, recipe, config, data_root, out_dir, **kwargs):
+        seen["recipe"] = recipe
+        return [{"epoch": 1, "loss": 0.0}]
+
+    monkeypatch.setattr(e2e_segpose.train.finetune, "finetune", capture)
+    (tmp_path / "base.pt").write_bytes(b"")
+    (tmp_path / "data").mkdir()
+    args = ["finetune", str(tmp_path / "base.pt"), "e2e_demo", "--data", str(tmp_path / "data")]
+    assert main([*args, "--out", str(tmp_path / "a"), "--seed", "7", "--epochs", "1"]) == 0
+    assert (seen["recipe"].seed, seen["recipe"].optim.epochs) == (7, 1)
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert (seen["recipe"].seed, seen["recipe"].optim.epochs) == (0, 2)  # e2e_demo.toml's own

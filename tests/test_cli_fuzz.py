@@ -120,6 +120,7 @@ SWEEP = {
         "--out": OUT_DIR,
         "--device": DEVICE,
         "--epochs": POSITIVE,
+        "--seed": NON_NEGATIVE,
         "--init": IN_FILE,
     },
     "finetune": {
@@ -129,6 +130,7 @@ SWEEP = {
         "--out": OUT_DIR,
         "--device": DEVICE,
         "--epochs": POSITIVE,
+        "--seed": NON_NEGATIVE,
     },
     "eval": {
         0: IN_FILE,

@@ -32,6 +32,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_device_argument(parser)
     parser.add_argument("--epochs", type=positive_int, default=None, help="override the recipe's number of epochs")
+    parser.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=None,
+        help="override the recipe's seed (saved with it beside the checkpoint)",
+    )
     parser.set_defaults(resumable=True)
 
 
@@ -73,9 +79,11 @@ def fusion_config(conf_threshold: float | None):
     return FusionConfig() if conf_threshold is None else FusionConfig(conf_threshold=conf_threshold)
 
 
-def with_epochs(recipe, epochs: int | None):
-    """``recipe`` with ``[optim] epochs`` replaced when ``epochs`` is given."""
-    return recipe if epochs is None else replace(recipe, optim=replace(recipe.optim, epochs=epochs))
+def with_overrides(recipe, *, epochs: int | None = None, seed: int | None = None):
+    """``recipe`` with ``[optim] epochs`` and ``seed`` replaced where given."""
+    if epochs is not None:
+        recipe = replace(recipe, optim=replace(recipe.optim, epochs=epochs))
+    return recipe if seed is None else replace(recipe, seed=seed)
 
 
 def counted(count: int, noun: str) -> str:

@@ -81,7 +81,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from e2e_segpose.commands._shared import with_epochs
+    from e2e_segpose.commands._shared import with_overrides
     from e2e_segpose.data.synth import generate_split
     from e2e_segpose.reports.demo_report import DemoSetup, write_demo_report
     from e2e_segpose.train.baseline import train_baseline
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.train.recipe import load_recipe
 
     out = Path(args.out)
-    recipe = with_epochs(load_recipe(args.recipe), args.epochs)
+    recipe = with_overrides(load_recipe(args.recipe), epochs=args.epochs)
     size = dict(width=recipe.data.image_width, height=recipe.data.image_height, rotations=args.rotations)
     data = out / "data"
     checkpoint = out / "train" / CHECKPOINT_NAME

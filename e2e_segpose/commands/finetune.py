@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from e2e_segpose.commands._shared import add_run_arguments, counted, existing_file, recipe_name, with_epochs
+from e2e_segpose.commands._shared import add_run_arguments, counted, existing_file, recipe_name, with_overrides
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     with run_folder(args.out, resume=args.resume, force=args.force):
         history = finetune(
             args.checkpoint,
-            with_epochs(recipe, args.epochs),
+            with_overrides(recipe, epochs=args.epochs, seed=args.seed),
             config,
             args.data,
             args.out,

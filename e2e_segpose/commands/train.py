@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from e2e_segpose.commands._shared import add_run_arguments, counted, existing_file, recipe_name, with_epochs
+from e2e_segpose.commands._shared import add_run_arguments, counted, existing_file, recipe_name, with_overrides
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.train.loop import run_folder
     from e2e_segpose.train.recipe import load_recipe
 
-    recipe = with_epochs(load_recipe(args.recipe), args.epochs)
+    recipe = with_overrides(load_recipe(args.recipe), epochs=args.epochs, seed=args.seed)
     with run_folder(args.out, resume=args.resume, force=args.force):
         history = train_baseline(recipe, args.data, args.out, resume=args.resume, device=args.device, init=args.init)
     if is_main():

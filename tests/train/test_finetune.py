@@ -89,6 +89,16 @@ def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):
         load_e2e_recipe(bad)
 
 
+@pytest.mark.parametrize("path", sorted(RECIPES_DIR.glob("e2e_demo*.toml")), ids=lambda p: p.stem)
+def test_every_demo_finetuning_recipe_fits_the_demo_checkpoint(path):
+    """Each shipped e2e_demo* recipe loads, is named after its file, and fits demo.pt's architecture and targets."""
+    recipe, config = load_e2e_recipe(path)
+    demo = load_recipe("demo")
+    assert recipe.name == path.stem
+    assert (recipe.model, recipe.data.canonical_symmetric) == (demo.model, demo.data.canonical_symmetric)
+    assert config.pose_weight > 0
+
+
 @pytest.mark.parametrize(
     "key, value",
     [
