@@ -67,9 +67,8 @@ def _synchronise(device: torch.device) -> None:
 
 def _on_cpu(output: SegPoseOutput) -> SegPoseOutput:
     """``output`` detached on the CPU in float32 or wider, as ordinary tensors (copied from inference mode)."""
-    tensors = (output.seg_logits, output.kp_offsets, output.conf_logits)
-    return SegPoseOutput(
-        *(t.detach().to("cpu", torch.promote_types(t.dtype, torch.float32), copy=t.is_inference()) for t in tensors)
+    return output.map_tensors(
+        lambda t: t.detach().to("cpu", torch.promote_types(t.dtype, torch.float32), copy=t.is_inference())
     )
 
 

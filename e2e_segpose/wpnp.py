@@ -39,20 +39,35 @@ from torch.nn.utils.rnn import pad_sequence
 from e2e_segpose.fusion.types import FusionConfig, InstanceCells, PoseEstimate
 from e2e_segpose.layers import PnPResult, RobustKernel, weighted_pnp
 
-__all__ = ["stacked_candidates", "normalise_weights", "candidate_problem", "refine_poses", "refine_estimates"]
+__all__ = [
+    "stacked_candidates",
+    "stacked_pnp_logits",
+    "pnp_concentration",
+    "normalise_weights",
+    "candidate_problem",
+    "refine_poses",
+    "refine_estimates",
+]
 
 
-def _most_confident(instance: InstanceCells, top: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per keypoint, the ``top`` most confident of the instance's candidates (all when it has fewer cells).
-
-    Returns ``keypoints (k, N, 2)`` and ``confidences (k, N)``, ``k = min(top, C)`` (``C`` when
-    ``top`` is 0), differentiable: a gather of the instance's tensors.
-    """
+def _most_confident(instance: InstanceCells, top: int) -> torch.Tensor | None:
+    """Per keypoint, the cells of the ``top`` most confident of the instance's candidates: ``(k, N)``
+    indices into its cells, ``k = min(top, C)``; ``None`` for all of them (``top`` 0, or ``C <= top``)."""
     if top <= 0 or instance.num_cells <= top:
-        return instance.keypoints, instance.confidences
-    order = instance.confidences.detach().topk(top, dim=0).indices  # (k, N)
-    keypoints = instance.keypoints.gather(0, order[..., None].expand(-1, -1, 2))
-    return keypoints, instance.confidences.gather(0, order)
+        return None
+    return instance.confidences.detach().topk(top, dim=0).indices
+
+
+def _gathered(values: torch.Tensor, order: torch.Tensor | None) -> torch.Tensor:
+    """``values (C, N, ...)`` at the cells ``order (k, N)`` of each keypoint (all when ``None``), differentiable."""
+    if order is None:
+        return values
+    return values.gather(0, order.view(*order.shape, *(1,) * (values.dim() - 2)).expand(-1, -1, *values.shape[2:]))
+
+
+def _stacked(per_instance: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``(k_i, N, ...)`` per instance -> ``(I, N, max k_i, ...)``, zero-padded."""
+    return pad_sequence(list(per_instance), batch_first=True).transpose(1, 2)
 
 
 def stacked_candidates(
@@ -76,11 +91,37 @@ def stacked_candidates(
     if not instances:
         raise ValueError("instances must not be empty")
     like = instances[0].keypoints
-    chosen = [_most_confident(inst, top) for inst in instances]
-    x2d = pad_sequence([keypoints for keypoints, _ in chosen], batch_first=True).transpose(1, 2)
-    confidence = pad_sequence([confidences for _, confidences in chosen], batch_first=True).transpose(1, 2)
+    orders = [_most_confident(inst, top) for inst in instances]
+    x2d = _stacked([_gathered(inst.keypoints, order) for inst, order in zip(instances, orders)])
+    confidence = _stacked([_gathered(inst.confidences, order) for inst, order in zip(instances, orders)])
     kp3d = torch.stack([kp.to("cpu", like.dtype) for kp in keypoints_3d])  # on the host: one copy to the device
     return kp3d.to(like.device), x2d, confidence
+
+
+def stacked_pnp_logits(instances: Sequence[InstanceCells], top: int = 0) -> torch.Tensor | None:
+    """The weight head's log-weights of the candidates :func:`stacked_candidates` stacks: ``(I, N, C, 2)``
+    (padding 0), or ``None`` when the instances come from a network without the head.
+
+    Raises:
+        ValueError: some instances have the head's outputs and others not.
+    """
+    present = {inst.pnp_logits is not None for inst in instances}
+    if present == {False}:
+        return None
+    if present != {True}:
+        raise ValueError("instances of one problem must all have the weight head's pnp_logits, or none")
+    return _stacked([_gathered(inst.pnp_logits, _most_confident(inst, top)) for inst in instances])
+
+
+def pnp_concentration(instances: Sequence[InstanceCells]) -> torch.Tensor | None:
+    """``(I,)`` the concentration of each instance's pose distribution, ``exp`` of the weight head's mean
+    log-scale over its cells (differentiable), or ``None`` without the head (:func:`stacked_pnp_logits`)."""
+    present = {inst.pnp_scale_logits is not None for inst in instances}
+    if present == {False}:
+        return None
+    if present != {True}:
+        raise ValueError("instances of one problem must all have the weight head's pnp_scale_logits, or none")
+    return torch.stack([inst.pnp_scale_logits.mean() for inst in instances]).exp()
 
 
 def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
@@ -100,15 +141,25 @@ def candidate_problem(
     top: int = 0,
     weight_power: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The weighted PnP problems of the instances: ``x3d (I, N, 3)``, ``x2d (I, N, C, 2)``, ``weight (I, N, C)``.
+    """The weighted PnP problems of the instances: ``x3d (I, N, 3)``, ``x2d (I, N, C, 2)`` and
+    ``weight (I, N, C)``, or ``(I, N, C, 2)`` (x, y) for instances of a network with the weight head.
 
-    The weights are the confidences to ``weight_power``, 0 below ``min_confidence``, normalised
-    per instance (:func:`normalise_weights`); ``top`` keeps only each keypoint's most confident
-    candidates (:func:`stacked_candidates`). In ``dtype``, differentiable w.r.t. the instances'
-    keypoints and confidences.
+    The weights are the confidences to ``weight_power``, 0 below ``min_confidence``; with the
+    weight head, those (detached) times ``exp`` of the head's log-weights of the candidate
+    (:func:`stacked_pnp_logits`; a head at zero changes nothing). Normalised per instance
+    (:func:`normalise_weights`), which makes the head's weights a softmax over the instance's
+    candidates times their count. ``top`` keeps only each keypoint's most confident candidates
+    (:func:`stacked_candidates`). In ``dtype``, differentiable w.r.t. the instances' keypoints
+    and either their confidences or, with the head, its log-weights.
     """
     x3d, x2d, confidence = (v.to(dtype) for v in stacked_candidates(instances, keypoints_3d, top))
-    return x3d, x2d, normalise_weights(_floored(confidence, min_confidence) ** weight_power)
+    weight = _floored(confidence, min_confidence) ** weight_power
+    logits = stacked_pnp_logits(instances, top)
+    if logits is not None:
+        logits = logits.to(dtype)
+        shift = logits.detach().flatten(1).amax(-1).view(-1, 1, 1, 1)  # exp without overflow; cancels below
+        weight = weight.detach()[..., None] * (logits - shift).exp()
+    return x3d, x2d, normalise_weights(weight)
 
 
 def refine_poses(

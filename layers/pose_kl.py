@@ -5,7 +5,9 @@ inverse standard deviations of the pixels) defines a distribution over poses ``y
 
     p(y) = exp(-f(y)) / Z,     f = c / 2,     Z = integral exp(-f(y)) dy,
 
-whose mode is the solved pose. Trained on ``-log p(y_gt) = f(y_gt) + log Z`` (the KL divergence
+whose mode is the solved pose; a ``concentration`` ``s > 0`` per problem sharpens or widens
+it, ``p_s(y) = exp(-s f(y)) / Z_s``, without moving its mode (for least squares this is the
+weights scaled by ``sqrt(s)``). Trained on ``-log p(y_gt) = f(y_gt) + log Z`` (the KL divergence
 from a target concentrated at the true pose ``y_gt`` to ``p``, up to the target's entropy, as in
 EPro-PnP, Chen et al., CVPR 2022), the weights learn both where the pose is and how sure it is:
 ``f(y_gt)`` pulls the cost down at the truth, the log-partition ``log Z`` pushes it up
@@ -178,6 +180,7 @@ def pose_kl_loss(
     spread: float = 1.5,
     covariance: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    concentration: torch.Tensor | None = None,
 ) -> PoseKL:
     """``-log p(y_gt) = f(y_gt) + log Z`` of the pose distribution the weighted PnP's cost defines.
 
@@ -193,9 +196,11 @@ def pose_kl_loss(
         covariance: ``(B, 6, 6)`` the proposal's covariance in place of ``spread^2 A^-1`` (``"mc"``;
             constant, e.g. to hold the estimator fixed under finite differences).
         generator: seeds the proposal's draws (``"mc"``).
+        concentration: ``(B,)`` positive ``s``, the energy ``s f`` in place of ``f`` (module
+            docstring; differentiable), ``None`` for 1.
 
     Returns:
-        :class:`PoseKL`.
+        :class:`PoseKL`, its energies those of ``s f``.
 
     Raises:
         ValueError: an unknown method, a bad sample count or spread, or wrong shapes.
@@ -211,7 +216,12 @@ def pose_kl_loss(
     t_gt = _check_tensor("t_gt", t_gt, tuple(t.shape), x3d)
     kernel = "l2" if robust is None else robust.kind
     problem, delta = _scaled(_flat_problem(x3d, x2d, weight, K), robust)
-    half = delta.square() / 2
+    half = delta.square() / 2  # f = half * (the cost of the threshold-scaled problem)
+    if concentration is not None:
+        concentration = _check_tensor("concentration", concentration, (x3d.shape[0],), x3d)
+        if not bool((concentration.detach() > 0).all()) or not bool(torch.isfinite(concentration.detach()).all()):
+            raise ValueError("concentration must be finite and positive")
+        half = half * concentration
     planar_problem = planar(problem)
     target = weighted_cost(planar_problem, pose_matrix(R_gt, t_gt), kernel)
     model = quadratic_model(planar_problem, pose_matrix(R, t), kernel)

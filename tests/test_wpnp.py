@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from e2e_segpose.estimate import estimate_poses
-from e2e_segpose.fusion.instances import detect_instances, instance_from_cells
+from e2e_segpose.fusion.instances import detach_to_cpu, detect_instances, instance_from_cells
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import project_points
 from e2e_segpose.layers import RobustKernel, weighted_pnp
-from e2e_segpose.wpnp import normalise_weights, refine_estimates, refine_poses, stacked_candidates
+from e2e_segpose.wpnp import (
+    candidate_problem,
+    normalise_weights,
+    pnp_concentration,
+    refine_estimates,
+    refine_poses,
+    stacked_candidates,
+)
 
 from synthetic_outputs import BOX, CAMERA, IMAGE_SIZE, one_object_scene, with_gradients
 
@@ -150,7 +159,9 @@ def test_the_instances_of_a_batch_of_images_are_refined_in_one_call(monkeypatch)
     import e2e_segpose.estimate as estimate
 
     scenes = [one_object_scene(np.random.default_rng(seed))[0].output() for seed in (8, 9)]
-    batch = type(scenes[0])(*(torch.cat(parts) for parts in zip(*(vars(o).values() for o in scenes))))
+    batch = type(scenes[0])(
+        *(torch.cat(parts) for parts in zip(*(vars(o).values() for o in scenes)) if None not in parts)
+    )
     cameras = np.stack([CAMERA, CAMERA * np.array([[1.1], [1.1], [1.0]])])  # a different camera per image
     apart = [estimate_poses(output, BOX[None], K, IMAGE_SIZE, "wpnp")[0] for output, K in zip(scenes, cameras)]
     calls = []
@@ -161,3 +172,56 @@ def test_the_instances_of_a_batch_of_images_are_refined_in_one_call(monkeypatch)
     for [alone], [joint] in zip(apart, together):
         np.testing.assert_allclose(joint.t, alone.t, atol=1e-6)
         np.testing.assert_allclose(joint.R, alone.R, atol=1e-6)
+
+
+def _with_head(output, logits: torch.Tensor | None = None, scale: float = 0.0):
+    """``output`` with weight-head outputs (``logits (B, N, 2, S_h, S_w)``, default 0) that take gradients."""
+    b, n, _, s_h, s_w = output.kp_offsets.shape
+    logits = torch.zeros(b, n, 2, s_h, s_w) if logits is None else logits
+    return replace(
+        output,
+        pnp_logits=logits.clone().requires_grad_(True),
+        pnp_scale_logits=torch.full((b, s_h, s_w), scale, requires_grad=True),
+    )
+
+
+def test_a_fresh_weight_head_gives_the_confidence_weights_and_the_same_wpnp_poses():
+    scene, *_ = one_object_scene(np.random.default_rng(7))
+    noisy = np.zeros((scene.s_h, scene.s_w), dtype=bool)
+    noisy[: scene.s_h // 2] = True
+    scene.corrupt(noisy, error_px=3.0, conf_logit=-1.0)
+    output = scene.output()
+    [[plain]] = detect_instances(output, IMAGE_SIZE)
+    [[headed]] = detect_instances(_with_head(output), IMAGE_SIZE)
+    kp3d = [torch.from_numpy(BOX)]
+    _, _, weight = candidate_problem([plain], kp3d)
+    _, _, head_weight = candidate_problem([headed], kp3d)
+    assert head_weight.shape == (*weight.shape, 2)
+    torch.testing.assert_close(head_weight, weight[..., None].expand_as(head_weight))
+    [[a]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp")
+    [[b]] = estimate_poses(_with_head(output), BOX[None], CAMERA, IMAGE_SIZE, "wpnp")
+    np.testing.assert_allclose(b.t, a.t, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(b.R, a.R, rtol=0, atol=1e-6)
+
+
+def test_the_weight_heads_logits_weigh_each_axis_and_take_the_gradient_from_the_confidences():
+    output = with_gradients(one_object_scene(np.random.default_rng(4))[0].output())
+    logits = torch.randn(output.kp_offsets.shape, generator=torch.Generator().manual_seed(0)) * 3
+    headed = _with_head(output, logits, scale=0.7)
+    [[inst]] = detect_instances(headed, IMAGE_SIZE)
+    _, _, weight = candidate_problem([inst], [torch.from_numpy(BOX)], weight_power=2.0)
+    expected = inst.confidences.detach().double()[..., None] ** 2 * inst.pnp_logits.detach().double().exp()
+    expected = (expected / expected.mean()).transpose(0, 1)[None]  # (1, N, C, 2), mean 1
+    torch.testing.assert_close(weight, expected)
+    weight.square().sum().backward()
+    assert headed.pnp_logits.grad.abs().sum() > 0
+    assert output.conf_logits.grad is None or output.conf_logits.grad.abs().sum() == 0
+    concentration = pnp_concentration([inst])
+    torch.testing.assert_close(concentration, torch.tensor([0.7]).exp())
+    plain = detect_instances(output, IMAGE_SIZE)[0][0]
+    with pytest.raises(ValueError, match="must all have the weight head's pnp_logits, or none"):
+        candidate_problem([inst, plain], [torch.from_numpy(BOX)] * 2)
+    assert pnp_concentration([plain]) is None
+    [top] = detach_to_cpu([inst])
+    torch.testing.assert_close(top.pnp_logits, inst.pnp_logits.detach())
+    torch.testing.assert_close(top.pnp_scale_logits, inst.pnp_scale_logits.detach())

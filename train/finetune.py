@@ -14,7 +14,12 @@ the weighted PnP's cost defines (:func:`e2e_segpose.layers.pose_kl_loss`, Monte-
 log-partition), at the canonical pose of symmetric objects when the recipe trains on those; it
 trains the weights on where the pose is and how sure it is. The weights are the confidences
 normalised to mean 1 per instance, so the distribution's concentration is that of a 1 px noise
-per candidate at the mean confidence.
+per candidate at the mean confidence. With ``weight_head`` the network gets the weight head
+(:meth:`~e2e_segpose.model.SegPoseNet.add_pnp_weight_head`, zero at the start, so the first
+step sees the confidence weights): the weights become the detached confidences times the
+head's weight of each candidate's x and y (:func:`e2e_segpose.wpnp.candidate_problem`), so the
+pose terms train the head and leave the confidences, and with them the detection threshold,
+to ``L_conf``; the head's scale is ``L_kl``'s concentration.
 
 The network runs as baseline training runs it (:func:`~e2e_segpose.train.baseline.training_forward`:
 the recipe's ``precision`` and ``channels_last``). The weighted PnP minimises least squares or,
@@ -66,7 +71,7 @@ from e2e_segpose.train.distributed import refuse_launch
 from e2e_segpose.train.loop import fit
 from e2e_segpose.train.recipe import load_recipe, recipe_path
 from e2e_segpose.trained import match_objects
-from e2e_segpose.wpnp import candidate_problem
+from e2e_segpose.wpnp import candidate_problem, pnp_concentration
 
 __all__ = ["E2EConfig", "PoseTerm", "load_e2e_recipe", "finetune"]
 
@@ -95,6 +100,10 @@ class E2EConfig:
         kl_weight: weight of ``L_kl`` (0: off).
         kl_method: its log-partition, ``"mc"`` (importance sampling) or ``"laplace"``.
         kl_samples: importance samples per instance (``"mc"``).
+        weight_head: give the network the weight head (:meth:`SegPoseNet.add_pnp_weight_head`;
+            kept when the baseline has one): the weighted PnP then weighs each candidate's x and
+            y by the detached confidence times the head's weight, the pose terms train the head
+            instead of the confidences, and ``L_kl`` takes the head's scale as its concentration.
 
     Raises:
         ValueError: a setting out of its range, named.
@@ -114,8 +123,11 @@ class E2EConfig:
     kl_weight: float = 0.0
     kl_method: str = "laplace"
     kl_samples: int = 64
+    weight_head: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.weight_head, bool):
+            raise ValueError(f"[e2e] weight_head must be true or false, got {self.weight_head!r}")
         for name in ("pose_weight", "seg_weight", "kl_weight"):
             if not (_number(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"[e2e] {name} must be a number >= 0, got {getattr(self, name)!r}")
@@ -272,7 +284,9 @@ class PoseTerm:
         capped = (used & (losses.detach() >= self.config.loss_cap)).sum().float()
         kl = zero
         if self.config.kl_weight > 0:
-            kl = self._kl(x3d, x2d, weight, K64, truth, classes, result).to(zero.dtype) + zero
+            concentration = pnp_concentration(instances)
+            concentration = None if concentration is None else concentration.to(x3d)
+            kl = self._kl(x3d, x2d, weight, K64, truth, classes, result, concentration).to(zero.dtype) + zero
         return {
             "loss_pose": mean.to(output.kp_offsets.dtype) + zero,
             "loss_kl": kl,
@@ -281,8 +295,9 @@ class PoseTerm:
             "pose_capped": capped,
         }
 
-    def _kl(self, x3d, x2d, weight, K, truth, classes, result) -> torch.Tensor:
-        """Mean ``L_kl`` over the converged instances with a valid loss (0 if none)."""
+    def _kl(self, x3d, x2d, weight, K, truth, classes, result, concentration) -> torch.Tensor:
+        """Mean ``L_kl`` over the converged instances with a valid loss (0 if none); ``concentration``
+        ``(I,)`` is the weight head's (``None`` without it)."""
         R_true, t_true = canonical_poses(
             truth[0].detach().cpu().numpy(), truth[1].detach().cpu().numpy(), [self.symmetries[c] for c in classes]
         )
@@ -300,6 +315,7 @@ class PoseTerm:
             method=self.config.kl_method,
             samples=self.config.kl_samples,
             generator=self.generator,
+            concentration=concentration,
         )
         used = result.converged & kl.valid
         return torch.where(used, kl.loss, 0.0).sum() / used.sum().clamp_min(1)
@@ -332,6 +348,8 @@ def finetune(
     class_weights = base.class_weights
     if class_weights is None:
         raise ValueError(f"{checkpoint} stores no class weights: is it a baseline training checkpoint?")
+    if config.weight_head and not network.pnp_weights:
+        network.add_pnp_weight_head()
     samples = training_split(recipe, data_root)
     objects = match_objects(base.objects, samples.objects, recipe.data.symmetric_ids)
     dataset = TrainingSet(samples, objects, recipe)

@@ -40,6 +40,17 @@ def check_output(output: SegPoseOutput) -> tuple[int, int, int]:
     n = off.shape[1]
     if tuple(conf.shape) != (b, n, s_h, s_w):
         raise ValueError(f"output.conf_logits must have shape {(b, n, s_h, s_w)}, got {tuple(conf.shape)}")
+    if (output.pnp_logits is None) != (output.pnp_scale_logits is None):
+        raise ValueError("output.pnp_logits and output.pnp_scale_logits come together (the weight head) or not at all")
+    if output.pnp_logits is not None:
+        if tuple(output.pnp_logits.shape) != (b, n, 2, s_h, s_w):
+            raise ValueError(
+                f"output.pnp_logits must have shape {(b, n, 2, s_h, s_w)}, got {tuple(output.pnp_logits.shape)}"
+            )
+        if tuple(output.pnp_scale_logits.shape) != (b, s_h, s_w):
+            raise ValueError(
+                f"output.pnp_scale_logits must have shape {(b, s_h, s_w)}, got {tuple(output.pnp_scale_logits.shape)}"
+            )
     return b, c, n
 
 

@@ -26,7 +26,21 @@ from e2e_segpose.fusion.checks import check_output, pixel_scale
 from e2e_segpose.fusion.types import FusionConfig, InstanceCells
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
 
-__all__ = ["cell_candidates", "detect_instances", "instance_from_cells", "group_cells", "detach_to_cpu"]
+__all__ = [
+    "cell_candidates",
+    "cell_pnp_logits",
+    "detect_instances",
+    "instance_from_cells",
+    "group_cells",
+    "detach_to_cpu",
+]
+
+
+def _image_of_cells(image: torch.Tensor | int, cell: torch.Tensor) -> torch.Tensor:
+    """``(F,)`` batch index of each cell, given one per cell or one for all (``(F, ...)`` indexing first)."""
+    if not isinstance(image, torch.Tensor):
+        image = torch.full_like(cell, int(image))  # a fill on the device, not a copy from the host
+    return image.expand_as(cell)
 
 
 def cell_candidates(
@@ -46,13 +60,22 @@ def cell_candidates(
     """
     s_h, s_w = output.grid_size
     offsets = output.kp_offsets
-    if not isinstance(image, torch.Tensor):
-        image = torch.full_like(cell, int(image))  # a fill on the device, not a copy from the host
-    image = image.expand_as(cell)  # both advanced indices: (F, ...) first
+    image = _image_of_cells(image, cell)
     centres = cell_centres(s_h, s_w, device=offsets.device, dtype=offsets.dtype).flatten(1)[:, cell].T  # (F, 2) units
     keypoints = (offsets.flatten(3)[image, :, :, cell] + centres[:, None, :]) / KEYPOINT_SCALE
     confidences = output.conf_logits.flatten(2)[image, :, cell].sigmoid()
     return keypoints, confidences, centres / KEYPOINT_SCALE
+
+
+def cell_pnp_logits(
+    output: SegPoseOutput, image: torch.Tensor | int, cell: torch.Tensor
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The weight head's ``pnp_logits (F, N, 2)`` and ``pnp_scale_logits (F,)`` of the given cells
+    (as :func:`cell_candidates` indexes them; keeps the autograd graph), ``(None, None)`` without the head."""
+    if output.pnp_logits is None or output.pnp_scale_logits is None:
+        return None, None
+    image = _image_of_cells(image, cell)
+    return output.pnp_logits.flatten(3)[image, :, :, cell], output.pnp_scale_logits.flatten(1)[image, cell]
 
 
 def detect_instances(
@@ -84,6 +107,7 @@ def detect_instances(
         prob, labels = output.seg_probs().flatten(2).max(dim=1)  # (B, S_h * S_w)
         image, cell = ((labels > 0) & (prob > config.min_cell_prob)).nonzero(as_tuple=True)  # (F,), row-major
     normalised, confidences, centres = cell_candidates(output, image, cell)  # of the F foreground cells only
+    pnp_logits, pnp_scale_logits = cell_pnp_logits(output, image, cell)
     with torch.no_grad():
         mean_kp = normalised.mean(dim=1)  # (F, 2), normalised units
         mean_conf = torch.nan_to_num(confidences.mean(dim=1), nan=-1.0)
@@ -104,6 +128,8 @@ def detect_instances(
                     confidences=confidences[sel],
                     class_probs=probs_k,
                     cell_centres=centres[sel] * scale,
+                    pnp_logits=None if pnp_logits is None else pnp_logits[sel],
+                    pnp_scale_logits=None if pnp_scale_logits is None else pnp_scale_logits[sel],
                 )
             )
     return instances
@@ -124,7 +150,18 @@ def instance_from_cells(
     scale = pixel_scale(image_size, output.kp_offsets, output.grid_size)
     keypoints, confidences, centres = cell_candidates(output, image, cells)
     probs = output.seg_logits[image].flatten(1)[:, cells].softmax(dim=0)[class_index]
-    return InstanceCells(class_index, output.grid_size, cells, keypoints * scale, confidences, probs, centres * scale)
+    pnp_logits, pnp_scale_logits = cell_pnp_logits(output, image, cells)
+    return InstanceCells(
+        class_index,
+        output.grid_size,
+        cells,
+        keypoints * scale,
+        confidences,
+        probs,
+        centres * scale,
+        pnp_logits,
+        pnp_scale_logits,
+    )
 
 
 def group_cells(image: torch.Tensor, labels: torch.Tensor, num_labels: int) -> Iterator[tuple[int, int, torch.Tensor]]:
@@ -177,14 +214,16 @@ def detach_to_cpu(instances: Sequence[InstanceCells]) -> list[InstanceCells]:
     one for all their floats (instead of one per instance and tensor)."""
     if not instances:
         return []
-    fields = ("keypoints", "confidences", "class_probs", "cell_centres")
-    tensors = [[getattr(inst, name).detach() for name in fields] for inst in instances]
+    fields = ("keypoints", "confidences", "class_probs", "cell_centres", "pnp_logits", "pnp_scale_logits")
+    tensors = [
+        [getattr(inst, name).detach() for name in fields if getattr(inst, name) is not None] for inst in instances
+    ]
     flat = [t for own in tensors for t in own]
     floats = iter(torch.split(torch.cat([t.reshape(-1) for t in flat]).cpu(), [t.numel() for t in flat]))
     cells = torch.split(torch.cat([inst.cells for inst in instances]).cpu(), [inst.num_cells for inst in instances])
     return [
         InstanceCells(
             inst.class_index, inst.grid_size, own_cells, *(next(floats).view(t.shape).to(t.dtype) for t in own)
-        )
+        )  # the head's two tensors, when present, come last, in the dataclass's order
         for inst, own_cells, own in zip(instances, cells, tensors)
     ]

@@ -137,6 +137,9 @@ class InstanceCells:
         confidences: ``(C, N)`` keypoint confidences in [0, 1].
         class_probs: ``(C,)`` probability of class ``k`` at each cell.
         cell_centres: ``(C, 2)`` cell centres in pixels of the ``image_size`` image.
+        pnp_logits: ``(C, N, 2)`` the weight head's log-weights of the candidates (x, y), or
+            ``None`` (a network without the head: the weighted PnP weighs by confidence).
+        pnp_scale_logits: ``(C,)`` the weight head's log-scale at each cell, or ``None``.
     """
 
     class_index: int
@@ -146,6 +149,8 @@ class InstanceCells:
     confidences: torch.Tensor
     class_probs: torch.Tensor
     cell_centres: torch.Tensor
+    pnp_logits: torch.Tensor | None = None
+    pnp_scale_logits: torch.Tensor | None = None
 
     @property
     def num_cells(self) -> int:

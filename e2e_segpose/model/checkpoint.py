@@ -4,7 +4,8 @@ On disk a checkpoint is a plain dict saved with ``torch.save`` and readable with
 ``torch.load(weights_only=True)``::
 
     {"format": "e2e-segpose-checkpoint", "format_version": 1,
-     "architecture": {"num_objects": K, "num_keypoints": N, "backbone": one of model.BACKBONES},
+     "architecture": {"num_objects": K, "num_keypoints": N, "backbone": one of model.BACKBONES
+                      [, "pnp_weights": True, a network with the end-to-end weight head]},
      "state_dict": {name: tensor}, "recipe": Recipe.to_dict(),
      "objects": [{"obj_id": int, "name": str, "symmetric": bool, "diameter": float, "keypoints": N x 3}, ...],
      "extra": {"class_weights": [K + 1 floats], "camera": {"K": 3 x 3, "width": int, "height": int},
@@ -332,12 +333,16 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: Checkpoint) -> Path:
 
 
 def _architecture_of(payload: Mapping[str, Any], source: str) -> dict[str, Any]:
-    """The ``architecture`` entry of a checkpoint, checked to have the constructor's fields."""
+    """The ``architecture`` entry of a checkpoint, checked to have the constructor's fields
+    (``pnp_weights``, the weight head, is optional: absent in checkpoints of networks without it)."""
     arch = payload.get("architecture")
     fields = ("num_objects", "num_keypoints", "backbone")
     if not isinstance(arch, Mapping) or any(field not in arch for field in fields):
         raise ValueError(f"{source}: 'architecture' must be a dict with {list(fields)}, got {arch!r}")
-    return {field: arch[field] for field in fields}
+    unknown = set(arch) - {*fields, "pnp_weights"}
+    if unknown:
+        raise ValueError(f"{source}: 'architecture' has unknown key(s) {sorted(unknown)}")
+    return {field: arch[field] for field in (*fields, "pnp_weights") if field in arch}
 
 
 def _recipe_of(payload: Mapping[str, Any], source: str) -> Recipe:

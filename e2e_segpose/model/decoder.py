@@ -70,10 +70,21 @@ class DecoderStream(nn.Module):
         self.convs = conv_set(self.up16.out_channels, head_width, 6)
         self.out = ConvUnit(2 * head_width, out_channels, 1, batch_norm=False, activation=False)
 
+    @property
+    def hidden_channels(self) -> int:
+        """Channels of :meth:`hidden`, the input of :attr:`out`."""
+        return int(self.out.conv.in_channels)
+
+    def hidden(self, f8: torch.Tensor, f16: torch.Tensor, f32: torch.Tensor) -> torch.Tensor:
+        """The last conv set's features ``(B, hidden_channels, H/8, W/8)``, before :attr:`out`.
+
+        ``f8 (B, C8, H/8, W/8)``, ``f16 (B, C16, H/16, W/16)``, ``f32 (B, C32, H/32, W/32)``.
+        """
+        return self.convs(self.up16(self.up32(f32, f16), f8))
+
     def forward(self, f8: torch.Tensor, f16: torch.Tensor, f32: torch.Tensor) -> torch.Tensor:
-        """``f8 (B, C8, H/8, W/8)``, ``f16 (B, C16, H/16, W/16)``, ``f32 (B, C32, H/32, W/32)``."""
-        x = self.up16(self.up32(f32, f16), f8)
-        return self.out(self.convs(x))
+        """``(B, out_channels, H/8, W/8)`` from the features of :meth:`hidden`."""
+        return self.out(self.hidden(f8, f16, f32))
 
     def darknet_blocks(self) -> Iterator[DarknetBlock]:
         yield from blocks_of(self.up32, self.up16, self.convs, self.out)

@@ -4,6 +4,13 @@ A Darknet encoder shared by two decoder streams. The segmentation stream predict
 of the stride-8 grid, logits over ``num_objects + 1`` classes (0 = background); the
 regression stream predicts ``3 N`` channels in the authors' order: ``N`` confidence logits,
 ``N`` x offsets, ``N`` y offsets (offsets from the cell centre, in the paper's [0, 10] units).
+
+Optionally (``pnp_weights=True``, the end-to-end mode's weight head) a 1x1 unit on the regression
+stream's last features predicts ``2 N + 1`` more channels per cell: a log-weight per keypoint and
+axis for the weighted PnP, added to the log of the (detached) confidence, and a log-scale, the
+concentration of the pose distribution (:mod:`e2e_segpose.wpnp`, ``docs/pnp.md``). It starts at
+zero, so a network given the head computes what it computed without it; without the head the
+network, its checkpoints and the authors' load and run as the paper's.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from e2e_segpose.model.blocks import DarknetBlock
+from e2e_segpose.model.blocks import ConvUnit, DarknetBlock
 from e2e_segpose.model.darknet import ENCODERS, DarknetEncoder, EncoderSpec
 from e2e_segpose.model.decoder import DecoderStream
 from e2e_segpose.model.inference import inference_copy
@@ -107,14 +114,18 @@ class SegPoseNet(nn.Module):
             ``"tiny"`` (same family, 2.9 M parameters, for CPU training), ``"tiny-wide"`` (``tiny``
             with the decoders' last conv set twice as wide, 3.2 M parameters) or
             ``"tiny-wide-deep8"`` (``tiny-wide`` with 4 residual blocks at stride 8, 3.3 M).
+        pnp_weights: add the weight head (module docstring; :meth:`add_pnp_weight_head`).
 
     Attributes:
-        num_objects, num_keypoints, backbone: the constructor arguments.
+        num_objects, num_keypoints, backbone, pnp_weights: the constructor arguments.
         encoder: the shared :class:`DarknetEncoder`.
         seg_stream, reg_stream: the two :class:`DecoderStream` s.
+        pnp_weight_head: the weight head's linear 1x1 unit, ``2 N + 1`` channels (``None`` without it).
     """
 
-    def __init__(self, num_objects: int, num_keypoints: int = 8, backbone: str = "darknet53") -> None:
+    def __init__(
+        self, num_objects: int, num_keypoints: int = 8, backbone: str = "darknet53", pnp_weights: bool = False
+    ) -> None:
         super().__init__()
         self.num_objects = _check_count("num_objects", num_objects)
         self.num_keypoints = _check_count("num_keypoints", num_keypoints)
@@ -126,11 +137,47 @@ class SegPoseNet(nn.Module):
         self.seg_stream = DecoderStream(self.encoder.feature_channels, num_objects + 1, spec.head_width)
         self.reg_stream = DecoderStream(self.encoder.feature_channels, 3 * num_keypoints, spec.head_width)
         self._init_heads()
+        if not isinstance(pnp_weights, bool):
+            raise ValueError(f"pnp_weights must be a bool, got {pnp_weights!r}")
+        self.pnp_weight_head: ConvUnit | None = None
+        if pnp_weights:
+            self.add_pnp_weight_head()
 
     @property
-    def architecture(self) -> dict[str, int | str]:
-        """``{"num_objects", "num_keypoints", "backbone"}``: what rebuilds this network."""
-        return {"num_objects": self.num_objects, "num_keypoints": self.num_keypoints, "backbone": self.backbone}
+    def pnp_weights(self) -> bool:
+        """Whether the network has the weight head."""
+        return self.pnp_weight_head is not None
+
+    @property
+    def architecture(self) -> dict[str, int | str | bool]:
+        """``{"num_objects", "num_keypoints", "backbone"}`` (and ``"pnp_weights": True`` with the
+        weight head): what rebuilds this network."""
+        arch: dict[str, int | str | bool] = {
+            "num_objects": self.num_objects,
+            "num_keypoints": self.num_keypoints,
+            "backbone": self.backbone,
+        }
+        if self.pnp_weights:
+            arch["pnp_weights"] = True
+        return arch
+
+    def add_pnp_weight_head(self) -> SegPoseNet:
+        """Give the network a weight head initialised to zero (all log-weights and the log-scale 0),
+        on the device and in the dtype of the regression head; returns ``self``.
+
+        Raises:
+            ValueError: it has one already.
+        """
+        if self.pnp_weight_head is not None:
+            raise ValueError("the network has a weight head already")
+        reference = self.reg_stream.out.conv.weight
+        head = ConvUnit(
+            self.reg_stream.hidden_channels, 2 * self.num_keypoints + 1, 1, batch_norm=False, activation=False
+        )
+        nn.init.zeros_(head.conv.weight)
+        nn.init.zeros_(head.conv.bias)
+        self.pnp_weight_head = head.to(reference.device, reference.dtype)
+        return self
 
     def _init_heads(self) -> None:
         """Small head weights; background logit set so foreground starts at ``SEG_FOREGROUND_PRIOR``.
@@ -169,13 +216,27 @@ class SegPoseNet(nn.Module):
         Returns:
             ``SegPoseOutput`` with ``seg_logits (B, K+1, H/8, W/8)``,
             ``kp_offsets (B, N, 2, H/8, W/8)`` and ``conf_logits (B, N, H/8, W/8)``, contiguous
-            (also from a :meth:`for_inference` copy, whose activations are ``channels_last``).
+            (also from a :meth:`for_inference` copy, whose activations are ``channels_last``);
+            with the weight head also ``pnp_logits (B, N, 2, H/8, W/8)`` and
+            ``pnp_scale_logits (B, H/8, W/8)``.
         """
         self.check_images(images)
         features = self.encoder(images)
         seg_logits = self.seg_stream(*features).contiguous()
-        conf_logits, kp_offsets = split_regression(self.reg_stream(*features).contiguous(), self.num_keypoints)
-        return SegPoseOutput(seg_logits=seg_logits, kp_offsets=kp_offsets, conf_logits=conf_logits)
+        if self.pnp_weight_head is None:
+            conf_logits, kp_offsets = split_regression(self.reg_stream(*features).contiguous(), self.num_keypoints)
+            return SegPoseOutput(seg_logits=seg_logits, kp_offsets=kp_offsets, conf_logits=conf_logits)
+        hidden = self.reg_stream.hidden(*features)
+        conf_logits, kp_offsets = split_regression(self.reg_stream.out(hidden).contiguous(), self.num_keypoints)
+        head = self.pnp_weight_head(hidden).contiguous()
+        n = self.num_keypoints
+        return SegPoseOutput(
+            seg_logits=seg_logits,
+            kp_offsets=kp_offsets,
+            conf_logits=conf_logits,
+            pnp_logits=head[:, : 2 * n].unflatten(1, (n, 2)),
+            pnp_scale_logits=head[:, 2 * n],
+        )
 
     def for_inference(self, *, winograd: bool = True) -> SegPoseNet:
         """A copy for fast inference: eval mode, batch norm folded into the convolutions, no gradients.

@@ -32,11 +32,25 @@ class SegPoseOutput:
         kp_offsets: ``(B, N, 2, S_h, S_w)`` keypoint offsets (x, y) from the cell centre, in
             regression units (the input width and height each span 10 units).
         conf_logits: ``(B, N, S_h, S_w)`` keypoint confidence logits (sigmoid gives s in [0, 1]).
+        pnp_logits: ``(B, N, 2, S_h, S_w)`` the weight head's log-weights per keypoint and axis
+            (x, y), or ``None`` (a network without the head).
+        pnp_scale_logits: ``(B, S_h, S_w)`` the weight head's log-scale, or ``None``.
     """
 
     seg_logits: torch.Tensor
     kp_offsets: torch.Tensor
     conf_logits: torch.Tensor
+    pnp_logits: torch.Tensor | None = None
+    pnp_scale_logits: torch.Tensor | None = None
+
+    def map_tensors(self, function) -> "SegPoseOutput":
+        """The output with ``function`` applied to each of its tensors (``None`` stays ``None``)."""
+        return SegPoseOutput(
+            *(
+                None if t is None else function(t)
+                for t in (self.seg_logits, self.kp_offsets, self.conf_logits, self.pnp_logits, self.pnp_scale_logits)
+            )
+        )
 
     @property
     def grid_size(self) -> tuple[int, int]:
@@ -46,11 +60,11 @@ class SegPoseOutput:
     def images(self, indices: Sequence[int]) -> "SegPoseOutput":
         """The outputs of the images ``indices`` of the batch, in that order."""
         rows = torch.as_tensor(list(indices), dtype=torch.long, device=self.seg_logits.device)
-        return SegPoseOutput(*(t.index_select(0, rows) for t in (self.seg_logits, self.kp_offsets, self.conf_logits)))
+        return self.map_tensors(lambda t: t.index_select(0, rows))
 
     def float(self) -> "SegPoseOutput":
         """The same outputs as float32 tensors (e.g. after a bfloat16 autocast forward pass)."""
-        return SegPoseOutput(self.seg_logits.float(), self.kp_offsets.float(), self.conf_logits.float())
+        return self.map_tensors(lambda t: t.float())
 
     def seg_probs(self) -> torch.Tensor:
         """Softmax class probabilities ``(B, K+1, S_h, S_w)``."""

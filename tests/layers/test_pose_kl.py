@@ -101,6 +101,49 @@ def test_laplace_loss_under_a_common_weight_scale_follows_the_closed_form():
 
 
 @pytest.mark.parametrize("method", ["mc", "laplace"])
+def test_a_concentration_under_least_squares_is_the_weights_scaled_by_its_square_root(method):
+    P, result = _solved(seed=3)
+    s = torch.tensor([0.5, 2.0, 7.0], dtype=F64)
+    draws = {"method": method, "samples": 64}
+    args = (P.x3d, P.x2d)
+    rest = (P.K, P.R, P.t, result.R, result.t)
+    concentrated = pose_kl_loss(
+        *args, P.weight, *rest, concentration=s, generator=torch.Generator().manual_seed(4), **draws
+    )
+    scaled = pose_kl_loss(
+        *args,
+        P.weight * s.sqrt().view(-1, *(1,) * (P.weight.dim() - 1)),
+        *rest,
+        generator=torch.Generator().manual_seed(4),
+        **draws,
+    )
+    assert concentrated.valid.all()
+    torch.testing.assert_close(concentrated.loss, scaled.loss, rtol=1e-10, atol=1e-10)
+
+
+def test_a_concentration_under_a_robust_kernel_follows_the_laplace_closed_form_and_its_derivative():
+    """``s f``: the target energy scales by s, ``log Z_s = log Z_1 + (1 - s) f* - 3 log s``; d loss / ds from it."""
+    robust = RobustKernel("cauchy", 1.5)
+    P, _ = _solved(seed=5, noise=2.0)
+    result = weighted_pnp(P.x3d, P.x2d, P.weight, P.K, P.R, P.t, robust=robust, **TIGHT)
+    assert result.converged.all()
+    args = (P.x3d, P.x2d, P.weight, P.K, P.R, P.t, result.R, result.t)
+    base = pose_kl_loss(*args, method="laplace", robust=robust)
+    s = torch.tensor([0.5, 2.0, 7.0], dtype=F64, requires_grad=True)
+    concentrated = pose_kl_loss(*args, method="laplace", robust=robust, concentration=s)
+    mode = pose_energy(P.x3d, P.x2d, P.weight, P.K, result.R, result.t, robust=robust)
+    s0 = s.detach()
+    torch.testing.assert_close(concentrated.target_energy, s0 * base.target_energy)
+    torch.testing.assert_close(concentrated.log_partition, base.log_partition + (1 - s0) * mode - 3 * torch.log(s0))
+    (grad,) = torch.autograd.grad(concentrated.loss.sum(), s)
+    torch.testing.assert_close(grad, base.target_energy - mode - 3 / s0)
+    with pytest.raises(ValueError, match="concentration must be finite and positive"):
+        pose_kl_loss(*args, method="laplace", concentration=torch.tensor([1.0, 0.0, 1.0], dtype=F64))
+    with pytest.raises(ValueError, match="concentration must have shape"):
+        pose_kl_loss(*args, method="laplace", concentration=torch.ones(2, dtype=F64))
+
+
+@pytest.mark.parametrize("method", ["mc", "laplace"])
 def test_the_loss_does_not_depend_on_the_object_frame_or_the_order_of_the_points(method):
     P, result = _solved(seed=3)
     args = (P.x3d, P.x2d, P.weight, P.K, P.R, P.t, result.R, result.t)

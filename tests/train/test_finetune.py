@@ -26,6 +26,19 @@ def _regression_weight(model: SegPoseNet) -> torch.Tensor:
     return next(p for name, p in model.reg_stream.out.named_parameters() if name.endswith("weight"))
 
 
+def _overfit(objects, batch) -> SegPoseNet:
+    """A tiny network overfit to the batch with the paper's losses, so that RANSAC-EPnP has a start."""
+    torch.manual_seed(0)
+    model = SegPoseNet(len(objects), backbone="tiny")
+    criterion = SegPoseLoss(torch.ones(len(objects) + 1))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(150):
+        opt.zero_grad()
+        criterion(model(batch.images), batch.cls, batch.kp2d).total.backward()
+        opt.step()
+    return model
+
+
 @pytest.mark.parametrize(
     "kind, extra",
     [
@@ -37,15 +50,7 @@ def _regression_weight(model: SegPoseNet) -> torch.Tensor:
 )
 def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(tiny_batch, kind, extra):
     objects, batch = tiny_batch
-    torch.manual_seed(0)
-    model = SegPoseNet(len(objects), backbone="tiny")
-    # first overfit the batch with the paper's losses so that RANSAC-EPnP has a start
-    criterion = SegPoseLoss(torch.ones(len(objects) + 1))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for _ in range(150):
-        opt.zero_grad()
-        criterion(model(batch.images), batch.cls, batch.kp2d).total.backward()
-        opt.step()
+    model = _overfit(objects, batch)
 
     cap = 1.0 if kind == "add" else 10.0
     config = E2EConfig(min_cells=2, pose_loss=kind, loss_cap=cap, **extra)
@@ -74,6 +79,38 @@ def test_few_steps_decrease_the_pose_loss_and_reach_keypoints_and_confidences(ti
     capped_term = PoseTerm(objects, (128, 96), E2EConfig(min_cells=2, pose_loss=kind, loss_cap=1e-9))
     capped = capped_term(model(batch.images), batch)
     assert capped["pose_capped"] == capped["pose_used"] > 0
+
+
+def test_the_weight_head_starts_where_the_confidences_were_and_takes_their_place_in_the_pose_terms(tiny_batch):
+    """A fresh head changes no pose; the pose loss then trains the head and the keypoints, not the
+    confidences (the detection threshold stays the paper's), and L_kl reaches the head's scale."""
+    objects, batch = tiny_batch
+    model = _overfit(objects, batch)
+    config = E2EConfig(min_cells=2, robust_kernel="cauchy", kl_weight=1e-3, kl_method="laplace", weight_head=True)
+    term = PoseTerm(objects, (128, 96), config)
+    without = term(model(batch.images), batch)
+    model.add_pnp_weight_head()
+    pose = term(model(batch.images), batch)
+    assert pose["pose_used"] == without["pose_used"] >= 2
+    torch.testing.assert_close(pose["loss_pose"], without["loss_pose"], rtol=1e-6, atol=1e-8)
+    torch.testing.assert_close(pose["loss_kl"], without["loss_kl"], rtol=1e-6, atol=1e-8)  # concentration exp(0)
+    head = model.pnp_weight_head.conv.weight  # (2N + 1, C, 1, 1): N x 2 log-weights, the log-scale
+    n = model.num_keypoints
+    grads = torch.autograd.grad(pose["loss_pose"], [head, _regression_weight(model)], retain_graph=True)
+    assert grads[0][: 2 * n].abs().sum() > 0 and grads[0][2 * n].abs().sum() == 0  # the scale is not in the pose
+    assert grads[1][:n].abs().sum() == 0, "the pose loss reached the confidences"
+    assert grads[1][n:].abs().sum() > 0, "no gradient reached the keypoint outputs"
+    (kl_head,) = torch.autograd.grad(pose["loss_kl"], head)
+    assert kl_head[2 * n].abs().sum() > 0 and kl_head[: 2 * n].abs().sum() > 0
+    opt = torch.optim.SGD(model.parameters(), lr=1e-4)
+    losses = []
+    for _ in range(6):
+        opt.zero_grad()
+        pose = term(model(batch.images), batch)
+        pose["loss_pose"].backward()
+        losses.append(float(pose["loss_pose"].detach()))
+        opt.step()
+    assert losses[-1] < 0.9 * losses[0], losses
 
 
 def test_e2e_recipes_load_and_reject_unknown_keys(tmp_path):
