@@ -1,6 +1,6 @@
 """Hand-made network outputs with known answers, shared by the fusion, estimate, wpnp and benchmark tests.
 
-:class:`SyntheticOutput` is the package's painter (:mod:`e2e_segpose.fusion.synthetic`) with the
+:class:`SyntheticOutput` is the painter of ``painted_outputs.py`` with the
 paper's grid as default: cells inside a rectangle get offsets pointing at the projected keypoints
 plus a little noise, so every strategy must recover the pose, and corrupting chosen cells shows
 what each strategy does. :func:`handcrafted_output` is a 2 x 3
@@ -14,11 +14,12 @@ import math
 import numpy as np
 import torch
 
-from e2e_segpose.fusion.synthetic import PaintedOutput
-from e2e_segpose.fusion.synthetic import cells_covering as painted_cells
-from e2e_segpose.fusion.synthetic import grid_mask as painted_mask
 from e2e_segpose.geometry import intrinsics_matrix, project_points, random_rotation
 from e2e_segpose.model.output import KEYPOINT_SCALE, SegPoseOutput, cell_centres
+
+from painted_outputs import PaintedOutput
+from painted_outputs import cells_covering as painted_cells
+from painted_outputs import grid_mask as painted_mask
 
 IMAGE_SIZE = (640, 480)  # the poses' image; the network input is 608 x 608 -> a 76 x 76 grid
 GRID = (76, 76)

@@ -9,7 +9,7 @@ an H100 (the whole check well under 5 minutes):
 - ``network``: the forward pass at inference, batch 1 and batch 8, float32 and bfloat16, eager
   and replayed as a CUDA graph: images/s;
 - ``end_to_end``: network (batch 8, the fastest setting above) plus the B-10 fusion of a
-  608x608 output holding 5 objects (a painted output, :mod:`e2e_segpose.fusion.synthetic`,
+  608x608 output holding 5 objects (a painted output, ``tests/painted_outputs.py``,
   since random weights detect nothing): images/s with the fusion after the network, and with
   the fusion in ``--fusion-workers`` processes overlapping the next batch's network pass. The
   paper reports 22 FPS on a TITAN X (30 ms network, 3-4 ms per object of fusion);
@@ -40,7 +40,6 @@ import numpy as np
 import torch
 
 from e2e_segpose.estimate import estimate_poses
-from e2e_segpose.fusion.synthetic import painted_scene
 from e2e_segpose.geometry import intrinsics_matrix
 from e2e_segpose.layers import weighted_pnp
 from e2e_segpose.layers.synthetic import random_pnp_problems
@@ -49,6 +48,9 @@ from e2e_segpose.model import SegPoseNet
 from e2e_segpose.recipe import OptimConfig
 from e2e_segpose.train.baseline import make_optimizer, paper_loss, prepare_model, training_forward
 from e2e_segpose.train.recipe import load_recipe
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the painted outputs: test support
+from painted_outputs import painted_scene  # noqa: E402
 
 NUM_CLASSES = 8
 """Object classes of the network, as for Occluded-LINEMOD."""

@@ -18,8 +18,8 @@ import torch
 from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.fusion.selection import correspondences
-from e2e_segpose.fusion.synthetic import painted_scene
 
+from painted_outputs import painted_scene
 from synthetic_outputs import BOX, CAMERA, GRID, IMAGE_SIZE
 
 NUM_CLASSES = 8

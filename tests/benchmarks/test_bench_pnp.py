@@ -54,7 +54,6 @@ import torch
 
 from e2e_segpose.estimate import estimate_poses
 from e2e_segpose.fusion.instances import detect_instances
-from e2e_segpose.fusion.synthetic import painted_scene
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.layers import weighted_pnp
 from e2e_segpose.layers.camera import project_points
@@ -62,6 +61,7 @@ from e2e_segpose.layers.epnp import weighted_epnp
 from e2e_segpose.layers.so3 import axis_angle_to_rotation_matrix
 from e2e_segpose.layers.synthetic import random_pnp_problems
 
+from painted_outputs import painted_scene
 from synthetic_outputs import BOX, CAMERA, GRID, IMAGE_SIZE
 
 BATCHES = (1, 64, 1024)

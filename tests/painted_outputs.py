@@ -1,12 +1,11 @@
-"""Painted network outputs with known answers, for tests, benchmarks and the GPU check.
+"""Painted network outputs with known answers, for the tests, the benchmarks and ``tools/gpu_check.py``.
 
 :class:`PaintedOutput` starts from a grid that is background everywhere and paints instances
 from known keypoints: the cells of a rectangle get the class and offsets pointing at the
 projected keypoints (plus Gaussian noise), so every fusion strategy must recover the pose, and
 :meth:`PaintedOutput.corrupt` shows what each strategy does with bad cells.
-:func:`painted_scene` paints several objects of a camera at once. Imports only
-:mod:`e2e_segpose.geometry` and the network's output type (it sits beside the fusion stages,
-not among them).
+:func:`painted_scene` paints several objects of a camera at once. Test support, not
+part of the package: it imports only :mod:`e2e_segpose.geometry` and the network's output type.
 """
 
 from __future__ import annotations
