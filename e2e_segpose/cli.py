@@ -81,10 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``segpose`` console script; returns the exit status."""
-    parser = build_parser()
     prog, args = "segpose", None
     with _sigterm_as_interrupt():
         try:
+            parser = build_parser()  # in the try: a Ctrl-C while the subcommands import is reported too
             argv = sys.argv[1:] if argv is None else list(argv)
             args = parser.parse_args(argv)
             args.command_line = ["segpose", *argv]  # what a report says produced it
