@@ -30,7 +30,8 @@ def _synth_hint(recipe: Recipe) -> str:
 
 
 def training_split(recipe: Recipe, data_root: str | Path) -> BopDataset:
-    """The recipe's training split ``data_root/<[data] split>``, checked by :func:`check_training_data`.
+    """The recipe's training split ``data_root/<[data] split>``, checked by :func:`check_training_data`;
+    its objects' symmetry flags are the recipe's ``[data] symmetric_ids`` where it sets them.
 
     Raises:
         FileNotFoundError: the split folder is missing (the message lists the splits present and
@@ -45,7 +46,8 @@ def training_split(recipe: Recipe, data_root: str | Path) -> BopDataset:
             f"recipe {recipe.name!r} trains on split {recipe.data.split!r}, but {split_dir} does not exist "
             f"(splits present: {', '.join(present) or 'none'}); synthetic data for it: {_synth_hint(recipe)}"
         )
-    samples = BopDataset(root, recipe.data.split)
+    ids = recipe.data.symmetric_ids
+    samples = BopDataset(root, recipe.data.split, symmetric_ids=None if ids is None else set(ids))
     check_training_data(samples, samples.objects, recipe)
     return samples
 

@@ -84,6 +84,18 @@ def test_annotations_without_a_model_are_reported_once_per_id(copy_root, tiny_re
     assert len([w for w in caught if "obj_id 99" in str(w.message)]) == 1
 
 
+def test_recipe_symmetric_ids_set_the_symmetry_flags_of_the_training_objects(tiny_root):
+    from e2e_segpose.train.dataset import training_split
+
+    data = {"image_width": 128, "image_height": 96}
+    found = {o.obj_id: o.symmetric for o in training_split(Recipe.from_dict({"data": data}), tiny_root).objects}
+    flipped = next(obj_id for obj_id, symmetric in found.items() if not symmetric)
+    recipe = Recipe.from_dict({"data": {**data, "symmetric_ids": [flipped]}})
+    assert {o.obj_id: o.symmetric for o in training_split(recipe, tiny_root).objects} == {
+        obj_id: obj_id == flipped for obj_id in found
+    }
+
+
 def test_recipe_symmetric_ids_must_name_objects_of_the_data(tiny_root):
     samples = BopDataset(tiny_root, "train")
     recipe = Recipe.from_dict({"data": {"symmetric_ids": [77], "image_width": 128, "image_height": 96}})
