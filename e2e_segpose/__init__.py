@@ -25,11 +25,14 @@ The modules, bottom to top; each imports only modules of the lines before its ow
    ``bop_results`` -- BOP'19 results files;
 4. ``model`` -- ``SegPoseNet``, its output ``SegPoseOutput``, the authors' and this project's
    checkpoints (``Checkpoint``);
-5. ``data`` -- BOP reading and writing, synthetic scenes, rendering, augmentation, grid targets;
+5. ``data`` -- BOP reading and writing, augmentation, grid targets;
    ``losses`` -- the training losses; ``metrics`` -- REP, ADD, ADD-S, per-object tables;
    ``fusion`` -- the strategy registry (``fusion.strategies``), output -> instances -> correspondences
    -> RANSAC-EPnP;
-6. ``wpnp`` -- the ``wpnp`` strategy (RANSAC poses refined by the weighted PnP);
+6. ``synth`` -- the synthetic-data generator beside ``data`` (it writes with ``data``'s BOP writers):
+   rendering, scene sampling, the embedded objects, backgrounds, the rendered and the pasted
+   splits; in the package only ``commands`` import it;
+   ``wpnp`` -- the ``wpnp`` strategy (RANSAC poses refined by the weighted PnP);
    ``diagnostics`` -- keypoint errors; ``visualize`` -- the paper's Fig. 3 rows;
    ``trained`` -- a checkpoint paired with a dataset's objects;
    ``authors_data`` -- the authors' keypoint files in the BOP frames; ``self_check`` -- their

@@ -52,7 +52,7 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def objects():
-    from e2e_segpose.data.embedded import embedded_objects
+    from e2e_segpose.synth.embedded import embedded_objects
 
     return embedded_objects()
 
@@ -65,7 +65,7 @@ TINY_SIZE = {"image_width": 128, "image_height": 96, "input_width": 128, "input_
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
     """``root/train``: 4 rendered 128x96 images with two embedded objects each."""
-    from e2e_segpose.data.synth import generate_split
+    from e2e_segpose.synth.generate import generate_split
 
     root = tmp_path_factory.mktemp("tiny_bop")
     K = intrinsics_matrix(300.0, 300.0, 63.5, 47.5)

@@ -16,7 +16,7 @@ LEVELS = [
     {"objects", "bop_results"},
     {"model"},
     {"data", "losses", "metrics", "fusion"},
-    {"wpnp", "diagnostics", "visualize", "trained", "authors_data", "self_check"},
+    {"synth", "wpnp", "diagnostics", "visualize", "trained", "authors_data", "self_check"},
     {"estimate"},
     {"evaluate", "predict"},
     {"authors_eval"},
@@ -125,6 +125,17 @@ def test_no_module_imports_one_above_it():
             assert imp.source == "e2e_segpose.cli", f"{imp.source} imports from the package's front door"
             continue
         assert source == target or level[target] < level[source], f"{imp.source} imports {imp.target}: not below it"
+
+
+SYNTH_IMPORTERS = {"synth", "commands"}
+"""The parts of the package that may import the synthetic-data generator (tests and tools may too)."""
+
+
+def test_only_the_commands_import_the_synthetic_data_generator():
+    """``synth`` sits beside ``data``, above it: the subcommands run it; the library (training too) never needs it."""
+    for imp in IMPORTS:
+        if _part(imp.target) == "synth":
+            assert _part(imp.source) in SYNTH_IMPORTERS, f"{imp.source} imports {imp.target}"
 
 
 def test_the_front_door_imports_nothing_of_the_package_on_import():

@@ -29,12 +29,12 @@ def _refuse(*args, **kwargs):
 def paths(tmp_path, monkeypatch):
     """Placeholder inputs (never read: the work is stubbed) and the output paths of a command line."""
     import e2e_segpose.data.bop_dataset
-    import e2e_segpose.data.synth
     import e2e_segpose.model.checkpoint
     import e2e_segpose.reports.authors_report
     import e2e_segpose.reports.checkpoint_eval
     import e2e_segpose.reports.comparison
     import e2e_segpose.reports.demo_report
+    import e2e_segpose.synth.generate
     import e2e_segpose.train.baseline
     import e2e_segpose.train.finetune
 
@@ -47,7 +47,7 @@ def paths(tmp_path, monkeypatch):
         e2e_segpose.reports.authors_report,
     ):
         monkeypatch.setattr(module, "BopDataset", _refuse)
-    monkeypatch.setattr(e2e_segpose.data.synth, "generate_split", _refuse)
+    monkeypatch.setattr(e2e_segpose.synth.generate, "generate_split", _refuse)
     monkeypatch.setattr(e2e_segpose.train.baseline, "train_baseline", _refuse)
     monkeypatch.setattr(e2e_segpose.train.finetune, "finetune", _refuse)
     (tmp_path / "data").mkdir()

@@ -13,7 +13,7 @@ import time
 import pytest
 
 from e2e_segpose.cli import main
-from e2e_segpose.data.synth import ImageMaker
+from e2e_segpose.synth.generate import ImageMaker
 from e2e_segpose.train import baseline
 
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from e2e_segpose.data.embedded import embedded_objects
 from e2e_segpose.data.targets import GridTargets
 from e2e_segpose.diagnostics import KeypointDiagnostics, write_keypoint_table
 from e2e_segpose.model import SegPoseOutput
+from e2e_segpose.synth.embedded import embedded_objects
 
 # a 32x16 input: 2x4 cells of 8 px; one regression unit is 3.2 px in x and 1.6 px in y
 W, H = 32, 16

@@ -40,7 +40,7 @@ def test_a_ctrl_c_inside_code_that_catches_everything_is_delivered_after_it():
 
 
 def test_the_modules_that_import_trimesh_hold_ctrl_c_back_while_they_do():
-    for module in ("e2e_segpose/objects.py", "e2e_segpose/data/render.py", "e2e_segpose/data/embedded.py"):
+    for module in ("e2e_segpose/objects.py", "e2e_segpose/synth/render.py", "e2e_segpose/synth/embedded.py"):
         text = (REPO_ROOT / module).read_text()
         assert "with deferred_sigint():" in text and "\n    import trimesh\n" in text, module
         assert "\nimport trimesh\n" not in text, module

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from e2e_segpose.data.embedded import embedded_objects
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.targets import make_grid_targets
 from e2e_segpose.evaluate import oracle_truth
 from e2e_segpose.geometry import project, transform_points
 from e2e_segpose.symmetry import Symmetry, SymmetryAxis, canonical_pose, canonical_poses, canonical_symmetric_pose
+from e2e_segpose.synth.embedded import embedded_objects
 
 
 @pytest.fixture

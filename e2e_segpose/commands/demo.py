@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from e2e_segpose.commands._shared import with_epochs
-    from e2e_segpose.data.synth import generate_split
     from e2e_segpose.reports.demo_report import DemoSetup, write_demo_report
+    from e2e_segpose.synth.generate import generate_split
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.loop import CHECKPOINT_NAME, install_pretrained
     from e2e_segpose.train.recipe import load_recipe

@@ -1,4 +1,4 @@
-"""``segpose synth``: generate a synthetic BOP split (see :mod:`e2e_segpose.data.synth`)."""
+"""``segpose synth``: generate a synthetic BOP split (see :mod:`e2e_segpose.synth.generate`)."""
 
 from __future__ import annotations
 
@@ -118,7 +118,7 @@ def angle_bound(text: str) -> float:
 
 
 def add_rotations_argument(parser: argparse.ArgumentParser, default: str) -> None:
-    """``--rotations uniform|upright`` (``data.scene_sampling.ROTATION_SAMPLERS``), shared with ``demo``."""
+    """``--rotations uniform|upright`` (``synth.scene_sampling.ROTATION_SAMPLERS``), shared with ``demo``."""
     parser.add_argument(
         "--rotations",
         choices=("uniform", "upright"),
@@ -128,8 +128,8 @@ def add_rotations_argument(parser: argparse.ArgumentParser, default: str) -> Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from e2e_segpose.data.synth import generate_split
     from e2e_segpose.geometry import intrinsics_matrix
+    from e2e_segpose.synth.generate import generate_split
 
     if args.min_objects > args.max_objects:
         raise ValueError(f"--min-objects {args.min_objects} is more than --max-objects {args.max_objects}")
@@ -171,11 +171,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_paste(args: argparse.Namespace) -> int:
-    """``--paste-from``: :func:`e2e_segpose.data.paste.paste_split`."""
+    """``--paste-from``: :func:`e2e_segpose.synth.paste.paste_split`."""
     from pathlib import Path
 
-    from e2e_segpose.data.paste import paste_split
     from e2e_segpose.geometry import intrinsics_matrix
+    from e2e_segpose.synth.paste import paste_split
 
     rendering_only = {"--models": args.models, "--heldout": args.heldout, "--occlusion": args.occlusion}
     given = [flag for flag, value in rendering_only.items() if value]

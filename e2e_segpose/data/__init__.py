@@ -1,4 +1,4 @@
-"""Data: BOP-format I/O, synthetic scenes, rendering, augmentation and grid targets.
+"""Data: BOP-format I/O, augmentation and grid targets (the synthetic-data generator: :mod:`e2e_segpose.synth`).
 
 Which module does what; each imports only modules listed above it, so there are no circles:
 
@@ -14,15 +14,6 @@ BOP files (millimetres on disk, metres in memory), readers and writers side by s
     ``bop_scene``       a scene folder: ``scene_camera`` / ``scene_gt`` / ``scene_gt_info`` entries,
                         ``SceneWriter`` and ``read_scene``, ``rgb/`` and ``mask_visib/`` files
     ``bop_dataset``     a split as samples: ``BopDataset`` reads, ``write_split`` writes
-
-Rendering and synthetic scenes
-    ``atlas``           packing silhouette boxes into atlas pages (no GL)
-    ``render``          headless pyrender: RGB, depth, instance labels, full silhouettes
-    ``embedded``        the six default procedural objects
-    ``backgrounds``     procedural or image-folder backgrounds
-    ``scene_sampling``  one image's objects, poses (uniform or upright), occlusion profile, lighting
-    ``synth``           ``segpose synth``: settings, image jobs and workers, resume, the split writer
-    ``paste``           cut-and-paste training images from a BOP split (the paper's LM-O / YCB-V data)
 
 Training inputs
     ``resize``          a sample resized to the network input, ``K`` and masks kept consistent

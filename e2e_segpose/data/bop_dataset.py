@@ -191,7 +191,7 @@ def write_split(split_dir: str | Path, samples: Iterable[Sample], image_format: 
     """Write samples as a BOP split (scene folders from ``sample.scene_id``), adding to any present.
 
     ``scene_gt_info.json`` gets ``bbox_visib``, ``px_count_visib`` and ``visib_fract`` (the
-    full-silhouette fields need the models; :mod:`e2e_segpose.data.synth` writes them).
+    full-silhouette fields need the models; :mod:`e2e_segpose.synth.generate` writes them).
     """
     split_dir = Path(split_dir)
     writers: dict[int, SceneWriter] = {}

@@ -27,7 +27,7 @@ import time
 import numpy as np
 import pytest
 
-from e2e_segpose.data.synth import ImageMaker, SynthSettings, generate_split
+from e2e_segpose.synth.generate import ImageMaker, SynthSettings, generate_split
 
 SCENES = 10
 SETTINGS = SynthSettings(min_objects=5, max_objects=5)

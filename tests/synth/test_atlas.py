@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2e_segpose.data.atlas import ATLAS_SIDES, Tile, atlas_pages, page_size, shelf_pack
+from e2e_segpose.synth.atlas import ATLAS_SIDES, Tile, atlas_pages, page_size, shelf_pack
 
 
 def _coverage(page, width: int, height: int) -> np.ndarray:

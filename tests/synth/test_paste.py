@@ -1,4 +1,4 @@
-"""Cut-and-paste training images (``data.paste``): the pose model, re-rendered masks and keypoints,
+"""Cut-and-paste training images (``synth.paste``): the pose model, re-rendered masks and keypoints,
 occlusion, determinism, resuming and the source's masks, for pasted objects and whole foregrounds.
 
 The sources are small splits the tests render themselves: one embedded object per image, as the
@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from e2e_segpose.cli import main
-from e2e_segpose.data import paste as paste_module
 from e2e_segpose.data.bop_dataset import BopDataset
-from e2e_segpose.data.paste import PasteMaker, PasteSettings, PasteSource, paste_split, paste_transform
-from e2e_segpose.data.render import Renderer
-from e2e_segpose.data.synth import generate_split
 from e2e_segpose.geometry import intrinsics_matrix, project_points, random_rotation
+from e2e_segpose.synth import paste as paste_module
+from e2e_segpose.synth.generate import generate_split
+from e2e_segpose.synth.paste import PasteMaker, PasteSettings, PasteSource, paste_split, paste_transform
+from e2e_segpose.synth.render import Renderer
 
 W, H, N = 160, 120, 6
 K_SRC = intrinsics_matrix(220.0, 222.0, 79.5, 59.5)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from e2e_segpose.data.scene_sampling import UPRIGHT_ELEVATION_DEG, UPRIGHT_ROLL_DEG, sample_scene, upright_rotation
-from e2e_segpose.data.synth import DEFAULT_K
+from e2e_segpose.synth.generate import DEFAULT_K
+from e2e_segpose.synth.scene_sampling import UPRIGHT_ELEVATION_DEG, UPRIGHT_ROLL_DEG, sample_scene, upright_rotation
 
 
 def test_sample_scene_ranges(objects):

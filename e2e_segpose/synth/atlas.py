@@ -1,6 +1,6 @@
 """Packing silhouette boxes into atlas pages, so that one render pass draws many objects.
 
-:meth:`e2e_segpose.data.render.Renderer.silhouettes` renders each object's full silhouette
+:meth:`e2e_segpose.synth.render.Renderer.silhouettes` renders each object's full silhouette
 into a slot of a small square page rather than into a full frame of its own, since a pass costs
 about its pixel count. This module only lays the boxes out (no GL): :func:`atlas_pages` picks
 the smallest page of :data:`ATLAS_SIDES` that holds every box and shelf-packs them into it,

@@ -23,9 +23,9 @@ from e2e_segpose.cli import main
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.bop_models import read_models, write_models
 from e2e_segpose.data.bop_scene import mask_bbox
-from e2e_segpose.data.render import Renderer
-from e2e_segpose.data.synth import ImageMaker, SynthSettings, default_intrinsics, generate_split
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.synth.generate import ImageMaker, SynthSettings, default_intrinsics, generate_split
+from e2e_segpose.synth.render import Renderer
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 W, H, N = 128, 96, 6

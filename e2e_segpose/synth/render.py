@@ -22,7 +22,7 @@ One render makes two passes over the composite scene:
 :meth:`Renderer.silhouettes` gives each object's full (unoccluded, untruncated) silhouette.
 Rather than one full-frame pass per object, the objects' silhouette boxes (from the projected
 convex hull, 1 px margin) are packed into a small square atlas page (128 to 512 px, a pass
-costs about its pixel count; :mod:`e2e_segpose.data.atlas` lays them out) and rendered in one
+costs about its pixel count; :mod:`e2e_segpose.synth.atlas` lays them out) and rendered in one
 segmentation pass; moving an object's image by an integer pixel offset ``(du, dv)`` is the
 linear map ``inv(K_atlas) @ K_shifted`` of the camera frame (a shear that keeps depth), applied
 in the node's model matrix, and integer offsets leave rasterisation, hence the mask, unchanged.
@@ -57,12 +57,12 @@ GL_PLATFORM = _select_gl_platform()
 
 import pyrender  # noqa: E402  (the platform must be chosen before PyOpenGL is imported)
 
-from e2e_segpose.data.atlas import Placement, Tile, atlas_pages, page_size  # noqa: E402
 from e2e_segpose.data.bop_scene import mask_bbox  # noqa: E402
 from e2e_segpose.data.checks import check_intrinsics, check_pose  # noqa: E402
 from e2e_segpose.geometry import intrinsics_matrix, pose_matrix, project, transform_points  # noqa: E402
 from e2e_segpose.interrupts import deferred_sigint  # noqa: E402
 from e2e_segpose.objects import ObjectModel  # noqa: E402
+from e2e_segpose.synth.atlas import Placement, Tile, atlas_pages, page_size  # noqa: E402
 
 with deferred_sigint():  # trimesh's optional imports catch BaseException: a Ctrl-C there would be lost
     import trimesh

@@ -74,7 +74,7 @@ its patch shows) times the fraction of its warped patch that stays visible insid
 patch, unclipped) only for instances whose source patch showed the whole object
 (``visib_fract`` 1); ``bbox_visib``, ``px_count_visib`` and ``visib_fract`` for all.
 
-**Writing, determinism, resuming** are :mod:`e2e_segpose.data.synth`'s: image ``g`` is drawn from
+**Writing, determinism, resuming** are :mod:`e2e_segpose.synth.generate`'s: image ``g`` is drawn from
 ``SeedSequence([seed, crc32(split), g])`` alone, files are written by the same BOP writers and
 checked by the same manifest, and a re-run with the same settings (recorded in
 ``synth_config.json``, the paste unit among them, with a checksum of the source instances the
@@ -95,7 +95,6 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from e2e_segpose.data.backgrounds import BackgroundSource, background_source
 from e2e_segpose.data.bop_files import atomic_write_bytes, read_json, write_json_atomic
 from e2e_segpose.data.bop_models import read_models
 from e2e_segpose.data.bop_scene import (
@@ -109,9 +108,10 @@ from e2e_segpose.data.bop_scene import (
 )
 from e2e_segpose.data.checks import check_intrinsics
 from e2e_segpose.data.image_io import read_image, read_mask
-from e2e_segpose.data.render import Renderer, Silhouette
 from e2e_segpose.data.sample import Instance, Sample
-from e2e_segpose.data.synth import (
+from e2e_segpose.objects import ObjectModel
+from e2e_segpose.synth.backgrounds import BackgroundSource, background_source
+from e2e_segpose.synth.generate import (
     SETTINGS_ADDED_LATER,
     SplitBooks,
     SplitNumbering,
@@ -122,7 +122,7 @@ from e2e_segpose.data.synth import (
     objects_signature,
     prepare_models,
 )
-from e2e_segpose.objects import ObjectModel
+from e2e_segpose.synth.render import Renderer, Silhouette
 
 __all__ = [
     "MASK_SOURCES",
@@ -244,7 +244,7 @@ class PasteSettings(SplitNumbering):
     a foreground on its ray instead of moving its centre to a random pixel (objects always
     move). ``min_objects``, ``max_objects`` and ``allow_repeats`` are the object unit's (a
     foreground has its source image's instances); the other fields are
-    :class:`~e2e_segpose.data.synth.SynthSettings`'.
+    :class:`~e2e_segpose.synth.generate.SynthSettings`'.
     """
 
     source: str
@@ -683,7 +683,7 @@ def paste_split(
         out_root: dataset folder of the output; ``out_root/models`` is written unless present.
         n: number of images (image indices ``0 .. n-1``).
         backgrounds: folder of background images, e.g. PASCAL VOC ``JPEGImages`` (default:
-            procedural, :mod:`e2e_segpose.data.backgrounds`).
+            procedural, :mod:`e2e_segpose.synth.backgrounds`).
         seed: random seed; with ``split`` it determines every image.
         split: output split folder name.
         obj_ids: objects to paste (default: those of an existing ``out_root/models``, else every
@@ -705,7 +705,7 @@ def paste_split(
         masks: one of :data:`MASK_SOURCES`.
         models_subdir: the source's models folder.
         image_format, images_per_scene, flush_every, progress: as
-            :func:`e2e_segpose.data.synth.generate_split`.
+            :func:`e2e_segpose.synth.generate.generate_split`.
 
     Raises:
         ValueError: bad arguments (a scale other than ``(1, 1)`` for foregrounds), a source

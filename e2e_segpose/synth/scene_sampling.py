@@ -21,7 +21,7 @@ distances, so that they occlude each other. Per image (:func:`sample_scene`):
   side), intensity 1.5 to 4.5 and a slight colour tint.
 
 Every draw comes from the ``rng`` passed in, in a fixed order, so a scene is a function of the
-generator's state; :mod:`e2e_segpose.data.synth` renders, composites and writes the scenes.
+generator's state; :mod:`e2e_segpose.synth.generate` renders, composites and writes the scenes.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from e2e_segpose.data.render import Lighting, ObjectPose
 from e2e_segpose.geometry import random_rotation
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.synth.render import Lighting, ObjectPose
 
 __all__ = [
     "OCCLUSION_PROFILES",

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from e2e_segpose.data.render import Renderer
 from e2e_segpose.geometry import intrinsics_matrix, project_points, random_rotation
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.synth.render import Renderer
 
 W, H = 128, 96
 

@@ -2,9 +2,9 @@
 
 As the paper (Sec. 4.1): 3 to 8 objects at random image locations, orientations and
 distances over random backgrounds, so that they occlude each other. Per image, the scene is
-drawn by :mod:`e2e_segpose.data.scene_sampling` (objects, poses, occlusion profile, lighting),
-rendered (:mod:`e2e_segpose.data.render`: the occlusion state and the visible masks come from
-its label map) and composited over a background (:mod:`e2e_segpose.data.backgrounds`). This
+drawn by :mod:`e2e_segpose.synth.scene_sampling` (objects, poses, occlusion profile, lighting),
+rendered (:mod:`e2e_segpose.synth.render`: the occlusion state and the visible masks come from
+its label map) and composited over a background (:mod:`e2e_segpose.synth.backgrounds`). This
 module runs those jobs (:class:`ImageMaker`, in ``workers`` processes) and writes the split.
 
 Every rendered instance is annotated, however hidden: ``scene_gt_info.json`` records its
@@ -38,18 +38,18 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from e2e_segpose.data.backgrounds import BackgroundSource, background_source
 from e2e_segpose.data.bop_files import read_json, remove_temp_files, write_json_atomic
 from e2e_segpose.data.bop_models import copy_models, read_models, write_models
 from e2e_segpose.data.bop_scene import SceneWriter, gt_entry, gt_info_entry, scene_dirs, write_image_files
 from e2e_segpose.data.checks import check_intrinsics
-from e2e_segpose.data.embedded import embedded_objects
-from e2e_segpose.data.render import Renderer, Rendering, Silhouette
 from e2e_segpose.data.sample import Instance, Sample
-from e2e_segpose.data.scene_sampling import OCCLUSION_PROFILES, ROTATION_SAMPLERS, SceneSpec, sample_scene
 from e2e_segpose.data.workers import quiet_worker, starting_workers
 from e2e_segpose.geometry import intrinsics_matrix
 from e2e_segpose.objects import ObjectModel
+from e2e_segpose.synth.backgrounds import BackgroundSource, background_source
+from e2e_segpose.synth.embedded import embedded_objects
+from e2e_segpose.synth.render import Renderer, Rendering, Silhouette
+from e2e_segpose.synth.scene_sampling import OCCLUSION_PROFILES, ROTATION_SAMPLERS, SceneSpec, sample_scene
 
 __all__ = [
     "DEFAULT_K",
@@ -84,7 +84,7 @@ MANIFEST_FILE = "synth_manifest.json"
 
 
 class SplitNumbering:
-    """What the settings of a generated split share (:class:`SynthSettings`, ``data.paste.PasteSettings``):
+    """What the settings of a generated split share (:class:`SynthSettings`, ``synth.paste.PasteSettings``):
     the camera, per-image seeds and the numbering of images into scenes.
 
     Reads the ``split``, ``seed``, ``K`` (row-major), ``image_format`` and ``images_per_scene``
@@ -523,10 +523,10 @@ def generate_split(
         min_objects, max_objects: range of the number of objects per image.
         backgrounds: folder of background images (default: procedural backgrounds).
         occlusion: ``"normal"`` or ``"heavy"`` (see
-            :data:`~e2e_segpose.data.scene_sampling.OCCLUSION_PROFILES`).
+            :data:`~e2e_segpose.synth.scene_sampling.OCCLUSION_PROFILES`).
         allow_repeats: allow several instances of one object per image.
         rotations: ``"uniform"`` on SO(3) (the paper) or ``"upright"`` tabletop views
-            (:func:`~e2e_segpose.data.scene_sampling.upright_rotation`).
+            (:func:`~e2e_segpose.synth.scene_sampling.upright_rotation`).
         image_format: ``"jpg"`` (quality 95, as BOP's PBR splits) or ``"png"``.
         images_per_scene: images per BOP scene folder.
         workers: processes generating images in parallel (results do not depend on it).
