@@ -5,7 +5,8 @@ distances over random backgrounds, so that they occlude each other. Per image, t
 drawn by :mod:`e2e_segpose.synth.scene_sampling` (objects, poses, occlusion profile, lighting),
 rendered (:mod:`e2e_segpose.synth.render`: the occlusion state and the visible masks come from
 its label map) and composited over a background (:mod:`e2e_segpose.synth.backgrounds`). This
-module runs those jobs (:class:`ImageMaker`, in ``workers`` processes) and writes the split.
+module runs those jobs (:class:`ImageMaker`, in ``workers`` processes) and writes the split
+(with :mod:`e2e_segpose.synth.split_writer`, which ``segpose paste`` shares).
 
 Every rendered instance is annotated, however hidden: ``scene_gt_info.json`` records its
 ``visib_fract`` (visible pixels over the pixels of its full projected silhouette, counted in
@@ -26,21 +27,16 @@ the split holds (it is never truncated).
 
 from __future__ import annotations
 
-import hashlib
 import multiprocessing
-import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from e2e_segpose.data.bop_files import read_json, remove_temp_files, write_json_atomic
-from e2e_segpose.data.bop_models import copy_models, read_models, write_models
-from e2e_segpose.data.bop_scene import SceneWriter, gt_entry, gt_info_entry, scene_dirs, write_image_files
+from e2e_segpose.data.bop_models import read_models
+from e2e_segpose.data.bop_scene import gt_info_entry
 from e2e_segpose.data.checks import check_intrinsics
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.workers import quiet_worker, starting_workers
@@ -50,23 +46,25 @@ from e2e_segpose.synth.backgrounds import BackgroundSource, background_source
 from e2e_segpose.synth.embedded import embedded_objects
 from e2e_segpose.synth.render import Renderer, Rendering, Silhouette
 from e2e_segpose.synth.scene_sampling import OCCLUSION_PROFILES, ROTATION_SAMPLERS, SceneSpec, sample_scene
+from e2e_segpose.synth.split_writer import (
+    SplitNumbering,
+    SynthResult,
+    WrittenImage,
+    check_no_images_beyond,
+    check_or_write_config,
+    objects_signature,
+    prepare_models,
+    write_image,
+    write_split,
+)
 
 __all__ = [
     "DEFAULT_K",
     "default_intrinsics",
-    "SplitNumbering",
     "SynthSettings",
     "SynthImage",
-    "SynthResult",
     "ImageMaker",
     "generate_split",
-    "WrittenImage",
-    "SceneBook",
-    "SETTINGS_ADDED_LATER",
-    "check_no_images_beyond",
-    "check_or_write_config",
-    "objects_signature",
-    "prepare_models",
 ]
 
 DEFAULT_K = intrinsics_matrix(572.4114, 573.57043, 325.2611, 242.04899)
@@ -77,44 +75,6 @@ def default_intrinsics(width: int, height: int) -> np.ndarray:
     """:data:`DEFAULT_K` scaled from 640 x 480 to ``width x height`` (same field of view)."""
     sx, sy = width / 640.0, height / 480.0
     return intrinsics_matrix(DEFAULT_K[0, 0] * sx, DEFAULT_K[1, 1] * sy, DEFAULT_K[0, 2] * sx, DEFAULT_K[1, 2] * sy)
-
-
-CONFIG_FILE = "synth_config.json"
-MANIFEST_FILE = "synth_manifest.json"
-
-
-class SplitNumbering:
-    """What the settings of a generated split share (:class:`SynthSettings`, ``synth.paste.PasteSettings``):
-    the camera, per-image seeds and the numbering of images into scenes.
-
-    Reads the ``split``, ``seed``, ``K`` (row-major), ``image_format`` and ``images_per_scene``
-    attributes of the dataclass it is mixed into.
-    """
-
-    def check_numbering(self) -> None:
-        """Raise ``ValueError`` for a negative seed, a split that is not a plain folder name, an unknown
-        image format or a scene size below 1."""
-        if self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
-        if not self.split or "/" in self.split or self.split in (".", ".."):
-            raise ValueError(f"split must be a plain folder name, got {self.split!r}")
-        if self.image_format not in ("jpg", "png"):
-            raise ValueError(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
-        if self.images_per_scene < 1:
-            raise ValueError(f"images_per_scene must be positive, got {self.images_per_scene}")
-
-    @property
-    def camera(self) -> np.ndarray:
-        """The ``(3, 3)`` camera matrix of the written images."""
-        return np.reshape(np.asarray(self.K, dtype=np.float64), (3, 3))
-
-    def image_seed(self, index: int) -> np.random.SeedSequence:
-        """The seed of image ``index`` of the split (independent of any other image)."""
-        return np.random.SeedSequence([self.seed, zlib.crc32(self.split.encode()), index])
-
-    def location(self, index: int) -> tuple[int, int]:
-        """``(scene_id, im_id)`` of image ``index``."""
-        return divmod(index, self.images_per_scene)
 
 
 @dataclass(frozen=True)
@@ -155,17 +115,6 @@ class SynthImage:
 
     sample: Sample
     silhouettes: list[Silhouette]
-
-
-@dataclass(frozen=True)
-class WrittenImage:
-    """What a worker sends back for one written image."""
-
-    index: int
-    K: np.ndarray
-    gt: list[dict[str, Any]]
-    gt_info: list[dict[str, Any]]
-    files: dict[str, int]
 
 
 @dataclass
@@ -242,10 +191,6 @@ class ImageMaker:
     def _save(self, index: int, made: SynthImage, split_dir: Path) -> WrittenImage:
         """Write an image's rgb and mask files; returns its annotations."""
         sample, (w, h) = made.sample, made.sample.size
-        scene_dir = split_dir / f"{sample.scene_id:06d}"
-        masks = [inst.mask_visib for inst in sample.instances]
-        files = write_image_files(scene_dir, sample.im_id, sample.image, masks, self.settings.image_format)
-        gt = [gt_entry(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
         gt_info = [
             gt_info_entry(
                 inst.mask_visib,
@@ -256,7 +201,7 @@ class ImageMaker:
             )  # fmt: skip
             for inst, full in zip(sample.instances, made.silhouettes)
         ]
-        return WrittenImage(index, sample.K, gt, gt_info, files)
+        return write_image(split_dir, index, sample, gt_info, self.settings.image_format)
 
     def _finish_and_save(self, rendered: _Rendered, split_dir: Path) -> WrittenImage:
         return self._save(rendered.index, self._finish(rendered), split_dir)
@@ -287,161 +232,6 @@ class ImageMaker:
             self._renderer = None
 
 
-# ---------------------------------------------------------------------------------------------
-# Split bookkeeping: settings record, per-scene manifests, resume
-# ---------------------------------------------------------------------------------------------
-
-
-def objects_signature(objects: Sequence[ObjectModel]) -> list[dict[str, Any]]:
-    """Per object: id, name, symmetry and a SHA-1 of the mesh (vertices, faces)."""
-    out = []
-    for o in objects:
-        digest = hashlib.sha1(np.ascontiguousarray(o.mesh.vertices, dtype=np.float64).tobytes())
-        digest.update(np.ascontiguousarray(o.mesh.faces, dtype=np.int64).tobytes())
-        out.append({"obj_id": o.obj_id, "name": o.name, "symmetric": o.symmetric, "mesh_sha1": digest.hexdigest()})
-    return out
-
-
-SETTINGS_ADDED_LATER = {"rotations": "uniform"}
-"""Settings absent from older ``synth_config.json`` files, with the value those splits were made with."""
-
-
-def check_or_write_config(split_dir: Path, record: dict[str, Any]) -> None:
-    path = split_dir / CONFIG_FILE
-    if path.is_file():
-        old = read_json(path)
-        if isinstance(old, dict):
-            old = {**SETTINGS_ADDED_LATER, **old}  # splits written before a setting existed had its default
-        if old != record:
-            keys = (
-                sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
-                if isinstance(old, dict)
-                else ["*"]
-            )
-            raise ValueError(
-                f"{path}: this split was generated with other settings ({', '.join(keys)} differ); "
-                "use another --out or --split, or delete the split"
-            )
-    else:
-        split_dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(path, record)
-
-
-def prepare_models(models_out: Path, objects: Sequence[ObjectModel], models_dir: Path | None) -> None:
-    """Write the split's ``models/`` folder unless it exists; check its ids when it does."""
-    info = models_out / "models_info.json"
-    if info.is_file():
-        ids = read_json(info)
-        if not isinstance(ids, dict) or sorted(int(k) for k in ids) != sorted(o.obj_id for o in objects):
-            raise ValueError(f"{info} lists other objects than the ones being rendered; use another --out")
-    elif models_dir is not None:
-        copy_models(models_dir, models_out)
-    else:
-        write_models(objects, models_out)
-
-
-def check_no_images_beyond(split_dir: Path, settings: SynthSettings, n: int) -> None:
-    """Refuse a split that already holds images of index ``n`` or above (a split is never truncated)."""
-    held = []
-    for scene_dir in scene_dirs(split_dir):
-        first = int(scene_dir.name) * settings.images_per_scene
-        if first + settings.images_per_scene <= n:
-            continue  # every image this scene can hold is wanted
-        for name in ("scene_gt.json", MANIFEST_FILE):
-            path = scene_dir / name
-            data = read_json(path) if path.is_file() else {}
-            if not isinstance(data, dict):
-                raise ValueError(f"{path} must map image ids to entries")
-            held += [first + int(key) for key in data if str(key).isdigit()]
-    beyond = sorted({index for index in held if index >= n})
-    if beyond:
-        raise ValueError(
-            f"{split_dir} already holds images up to index {beyond[-1]}, more than the {n} asked for (--n); "
-            f"re-run with --n {beyond[-1] + 1} or more to complete it, or use another --out or --split"
-        )
-
-
-class SceneBook:
-    """One scene's annotations (``SceneWriter``) and manifest of verified image files."""
-
-    def __init__(self, scene_dir: Path) -> None:
-        self.scene_dir = scene_dir
-        for folder in (scene_dir, scene_dir / "rgb", scene_dir / "mask_visib"):
-            remove_temp_files(folder)
-        self.writer = SceneWriter(scene_dir)
-        path = scene_dir / MANIFEST_FILE
-        data = read_json(path) if path.is_file() else {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path} must map image ids to file checksums")
-        self.manifest: dict[int, dict[str, int]] = {int(k): v for k, v in data.items()}
-        self.pending = 0
-
-    def is_complete(self, im_id: int) -> bool:
-        """Whether the image is annotated and every file it lists is present with its checksum."""
-        files = self.manifest.get(im_id)
-        if files is None or im_id not in self.writer.complete_ids():
-            return False
-        if len(files) != len(self.writer.gt[im_id]) + 1:  # rgb + one mask per instance
-            return False
-        for rel, crc in files.items():
-            path = self.scene_dir / rel
-            if not path.is_file() or zlib.crc32(path.read_bytes()) != crc:
-                return False
-        return True
-
-    def add(self, im_id: int, record: WrittenImage) -> None:
-        self.writer.add(im_id, record.K, record.gt, record.gt_info)
-        self.manifest[im_id] = record.files
-        self.pending += 1
-
-    def flush(self) -> None:
-        """Write the scene JSONs, then the manifest (which is what marks images complete)."""
-        if self.pending:
-            self.writer.flush()
-            write_json_atomic(self.scene_dir / MANIFEST_FILE, {k: self.manifest[k] for k in sorted(self.manifest)})
-            self.pending = 0
-
-
-class SplitBooks:
-    """The :class:`SceneBook` of every scene holding images ``0 .. n - 1`` of a split, and which of
-    those images are still to be made (``todo``, in index order: not complete on disk)."""
-
-    def __init__(self, split_dir: Path, numbering: SplitNumbering, n: int, flush_every: int) -> None:
-        self.numbering = numbering
-        self.flush_every = flush_every
-        self.books: dict[int, SceneBook] = {}
-        self.todo: list[int] = []
-        for index in range(n):
-            scene_id, im_id = numbering.location(index)
-            if scene_id not in self.books:
-                self.books[scene_id] = SceneBook(split_dir / f"{scene_id:06d}")
-            book = self.books[scene_id]
-            if not book.is_complete(im_id):
-                self.todo.append(index)
-
-    def add(self, index: int, record: WrittenImage) -> None:
-        """Record image ``index``; its scene's files are rewritten every ``flush_every`` images."""
-        scene_id, im_id = self.numbering.location(index)
-        book = self.books[scene_id]
-        book.add(im_id, record)
-        if book.pending >= self.flush_every:
-            book.flush()
-
-    def flush(self) -> None:
-        """Write what every scene has pending."""
-        for book in self.books.values():
-            book.flush()
-
-
-@dataclass(frozen=True)
-class SynthResult:
-    """Outcome of :func:`generate_split`."""
-
-    split_dir: Path
-    generated: int
-    skipped: int
-
-
 _WORKER: ImageMaker | None = None
 
 
@@ -458,7 +248,7 @@ def _work(job: tuple[list[int], Path]) -> list[WrittenImage]:
 
 def _records(
     maker_args: tuple[SynthSettings, list[ObjectModel]], todo: list[int], split_dir: Path, workers: int
-) -> Iterator[WrittenImage]:
+) -> Generator[WrittenImage, None, None]:
     """Generate and write the images, in this process or in ``workers`` spawned processes.
 
     The pool is terminated (its workers stopped and joined) when this generator ends, is closed
@@ -567,17 +357,9 @@ def generate_split(
     check_no_images_beyond(split_dir, settings, n)
     prepare_models(out_root / "models", objects, models_path)
 
-    books = SplitBooks(split_dir, settings, n, flush_every)
-    todo = books.todo
-    skipped = n - len(todo)
-    bar = tqdm(total=n, initial=skipped, unit="img", desc=f"synth {split}", disable=not progress, dynamic_ncols=True)
-    records = _records((settings, objects), todo, split_dir, min(workers, max(len(todo), 1)))
-    try:
-        for record in records:
-            books.add(record.index, record)
-            bar.update(1)
-    finally:
-        records.close()  # stops the workers now, not when the generator is collected
-        bar.close()
-        books.flush()
-    return SynthResult(split_dir=split_dir, generated=len(todo), skipped=skipped)
+    def records(todo: list[int]) -> Generator[WrittenImage, None, None]:
+        return _records((settings, objects), todo, split_dir, min(workers, max(len(todo), 1)))
+
+    return write_split(
+        split_dir, settings, n, records, flush_every=flush_every, desc=f"synth {split}", progress=progress
+    )

@@ -74,7 +74,8 @@ its patch shows) times the fraction of its warped patch that stays visible insid
 patch, unclipped) only for instances whose source patch showed the whole object
 (``visib_fract`` 1); ``bbox_visib``, ``px_count_visib`` and ``visib_fract`` for all.
 
-**Writing, determinism, resuming** are :mod:`e2e_segpose.synth.generate`'s: image ``g`` is drawn from
+**Writing, determinism, resuming** are ``segpose synth``'s (both write with
+:mod:`e2e_segpose.synth.split_writer`): image ``g`` is drawn from
 ``SeedSequence([seed, crc32(split), g])`` alone, files are written by the same BOP writers and
 checked by the same manifest, and a re-run with the same settings (recorded in
 ``synth_config.json``, the paste unit among them, with a checksum of the source instances the
@@ -86,34 +87,24 @@ must be those objects', and by default they choose them: pasting into ``lmo``'s 
 from __future__ import annotations
 
 import zlib
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from e2e_segpose.data.bop_files import atomic_write_bytes, read_json, write_json_atomic
 from e2e_segpose.data.bop_models import read_models
-from e2e_segpose.data.bop_scene import (
-    GtRecord,
-    ImageRecord,
-    gt_entry,
-    gt_info_entry,
-    read_scene,
-    scene_dirs,
-    write_image_files,
-)
+from e2e_segpose.data.bop_scene import GtRecord, ImageRecord, gt_info_entry, read_scene, scene_dirs
 from e2e_segpose.data.checks import check_intrinsics
 from e2e_segpose.data.image_io import read_image, read_mask
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.synth.backgrounds import BackgroundSource, background_source
-from e2e_segpose.synth.generate import (
-    SETTINGS_ADDED_LATER,
-    SplitBooks,
+from e2e_segpose.synth.render import Renderer, Silhouette
+from e2e_segpose.synth.split_writer import (
     SplitNumbering,
     SynthResult,
     WrittenImage,
@@ -121,8 +112,9 @@ from e2e_segpose.synth.generate import (
     check_or_write_config,
     objects_signature,
     prepare_models,
+    write_image,
+    write_split,
 )
-from e2e_segpose.synth.render import Renderer, Silhouette
 
 __all__ = [
     "MASK_SOURCES",
@@ -614,16 +606,12 @@ class PasteMaker:
         """Generate image ``index`` and write its rgb and mask files; returns its annotations."""
         made = self.make(index)
         sample, (w, h) = made.sample, made.sample.size
-        masks = [inst.mask_visib for inst in sample.instances]
-        scene_dir = split_dir / f"{sample.scene_id:06d}"
-        files = write_image_files(scene_dir, sample.im_id, sample.image, masks, self.settings.image_format)
-        gt = [gt_entry(inst.obj_id, inst.R, inst.t) for inst in sample.instances]
         gt_info = []
         for inst, paste, sil in zip(sample.instances, made.pastes, made.silhouettes):
             whole = paste.source_visib_fract >= 1.0  # the patch is the whole object: its full silhouette is known
             full = {"bbox_obj": sil.bbox(), "px_count_all": sil.area, "px_count_valid": sil.count_in_image(w, h)}
             gt_info.append(gt_info_entry(inst.mask_visib, inst.visib_fract, **(full if whole else {})))
-        return WrittenImage(index, sample.K, gt, gt_info, files)
+        return write_image(split_dir, index, sample, gt_info, self.settings.image_format)
 
 
 def _output_ids(out_models: Path, obj_ids: Sequence[int] | None) -> list[int] | None:
@@ -740,26 +728,21 @@ def paste_split(
     maker = PasteMaker(settings, source)  # fails now on a bad backgrounds folder
     objects = [source.models[i] for i in settings.obj_ids]
     record: dict[str, Any] = {
-        **SETTINGS_ADDED_LATER,  # synth's check adds these to the record it reads back
         **asdict(settings),
         **{key: list(getattr(settings, key)) for key in ("K", "obj_ids", "scale")},  # as JSON reads them back
         "objects": objects_signature(objects),
         "source_instances": source.signature(settings.unit),
     }
     check_or_write_config(split_dir, record)
-    check_no_images_beyond(split_dir, settings, n)  # type: ignore[arg-type]  # it reads images_per_scene
+    check_no_images_beyond(split_dir, settings, n)
     _write_models(source, out_root / "models", objects)
 
-    books = SplitBooks(split_dir, settings, n, flush_every)
-    todo = books.todo
-    skipped = n - len(todo)
-    bar = tqdm(total=n, initial=skipped, unit="img", desc=f"paste {split}", disable=not progress, dynamic_ncols=True)
+    def records(todo: list[int]) -> Generator[WrittenImage, None, None]:
+        return (maker.write(index, split_dir) for index in todo)
+
     try:
-        for index in todo:
-            books.add(index, maker.write(index, split_dir))
-            bar.update(1)
+        return write_split(
+            split_dir, settings, n, records, flush_every=flush_every, desc=f"paste {split}", progress=progress
+        )
     finally:
-        bar.close()
         source.close()
-        books.flush()
-    return SynthResult(split_dir=split_dir, generated=len(todo), skipped=skipped)

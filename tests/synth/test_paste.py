@@ -212,6 +212,21 @@ def test_an_interrupted_run_resumes_to_the_same_files(pasted, source, tmp_path, 
         paste_split(source, "train", cut, progress=False, **{**PASTE, "max_angle": 30.0})
 
 
+def test_the_config_records_no_rotations_and_a_config_that_did_still_resumes(pasted, source, tmp_path):
+    out, _ = pasted
+    config = json.loads((out / "train" / "synth_config.json").read_text())
+    assert "rotations" not in config  # a rendered split's setting: pasting samples no rotations
+    older = tmp_path / "older"
+    shutil.copytree(out, older)
+    path = older / "train" / "synth_config.json"
+    path.write_text(json.dumps({"rotations": "uniform", **config}))  # as earlier versions wrote it
+    result = paste_split(source, "train", older, progress=False, **PASTE)
+    assert (result.generated, result.skipped) == (0, N)
+    path.write_text(json.dumps({**config, "rotations": "upright"}))
+    with pytest.raises(ValueError, match=r"other settings \(rotations differ\)"):
+        paste_split(source, "train", older, progress=False, **PASTE)
+
+
 def test_without_mask_visib_the_masks_are_rendered_from_the_poses(pasted, source, tmp_path):
     out, _ = pasted
     bare = tmp_path / "bare"
