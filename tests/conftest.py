@@ -65,11 +65,12 @@ TINY_SIZE = {"image_width": 128, "image_height": 96, "input_width": 128, "input_
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
     """``root/train``: 4 rendered 128x96 images with two embedded objects each."""
-    from e2e_segpose.synth.generate import generate_split
+    from e2e_segpose.synth.generate import SynthSettings, generate_split
 
     root = tmp_path_factory.mktemp("tiny_bop")
     K = intrinsics_matrix(300.0, 300.0, 63.5, 47.5)
-    generate_split(root, "train", n=4, width=128, height=96, K=K, min_objects=2, max_objects=2, seed=3, progress=False)
+    settings = SynthSettings(seed=3, width=128, height=96, K=K, min_objects=2, max_objects=2)
+    generate_split(root, settings, n=4, progress=False)
     return root
 
 

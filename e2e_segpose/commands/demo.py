@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
     from e2e_segpose.commands._shared import with_epochs
     from e2e_segpose.reports.demo_report import DemoSetup, write_demo_report
-    from e2e_segpose.synth.generate import generate_split
+    from e2e_segpose.synth.generate import SynthSettings, generate_split
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.loop import CHECKPOINT_NAME, install_pretrained
     from e2e_segpose.train.recipe import load_recipe
@@ -103,8 +103,9 @@ def run(args: argparse.Namespace) -> int:
             )
     print(f"[1/3] synthetic data in {data}")
     # the training split also with --pretrained: `segpose compare` fine-tunes on it
-    generate_split(data, recipe.data.split, n=args.n_train, seed=0, workers=args.workers, **size)
-    generate_split(data, "test", n=args.n_test, seed=1, occlusion="heavy", workers=args.workers, **size)
+    generate_split(data, SynthSettings(split=recipe.data.split, seed=0, **size), n=args.n_train, workers=args.workers)
+    heldout = SynthSettings(split="test", seed=1, occlusion="heavy", **size)
+    generate_split(data, heldout, n=args.n_test, workers=args.workers)
 
     if args.pretrained is not None:
         print(f"[2/3] using the pretrained {args.pretrained} (recipe {recipe.name!r}) in {out / 'train'}")

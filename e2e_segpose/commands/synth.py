@@ -129,7 +129,7 @@ def add_rotations_argument(parser: argparse.ArgumentParser, default: str) -> Non
 
 def run(args: argparse.Namespace) -> int:
     from e2e_segpose.geometry import intrinsics_matrix
-    from e2e_segpose.synth.generate import generate_split
+    from e2e_segpose.synth.generate import SynthSettings, generate_split
 
     if args.min_objects > args.max_objects:
         raise ValueError(f"--min-objects {args.min_objects} is more than --max-objects {args.max_objects}")
@@ -145,26 +145,22 @@ def run(args: argparse.Namespace) -> int:
     given = [flag for flag, value in paste_only.items() if value]
     if given:
         raise ValueError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} --paste-from")
-    split = args.split or ("test" if args.heldout else "train")
-    occlusion = args.occlusion or ("heavy" if args.heldout else "normal")
-    result = generate_split(
-        args.out,
-        split,
-        args.n,
-        models_dir=args.models,
+    settings = SynthSettings(
+        split=args.split or ("test" if args.heldout else "train"),
         seed=args.seed,
         width=args.width,
         height=args.height,
-        K=None if args.camera is None else intrinsics_matrix(*args.camera),
+        K=None if args.camera is None else tuple(intrinsics_matrix(*args.camera).flat),
         min_objects=args.min_objects,
         max_objects=args.max_objects,
-        backgrounds=args.backgrounds,
-        occlusion=occlusion,
+        occlusion=args.occlusion or ("heavy" if args.heldout else "normal"),
         allow_repeats=args.allow_repeats,
         rotations=args.rotations,
+        backgrounds=args.backgrounds,
         image_format=args.image_format,
-        workers=args.workers,
-        progress=not args.quiet,
+    )
+    result = generate_split(
+        args.out, settings, args.n, models_dir=args.models, workers=args.workers, progress=not args.quiet
     )
     print(f"{result.split_dir}: {counted(result.generated, 'image')} generated, {result.skipped} already complete")
     return 0
@@ -172,37 +168,31 @@ def run(args: argparse.Namespace) -> int:
 
 def run_paste(args: argparse.Namespace) -> int:
     """``--paste-from``: :func:`e2e_segpose.synth.paste.paste_split`."""
-    from pathlib import Path
-
     from e2e_segpose.geometry import intrinsics_matrix
-    from e2e_segpose.synth.paste import paste_split
+    from e2e_segpose.synth.paste import PasteSettings, paste_split
 
     rendering_only = {"--models": args.models, "--heldout": args.heldout, "--occlusion": args.occlusion}
     given = [flag for flag, value in rendering_only.items() if value]
     if given or args.workers != 1:
         raise ValueError(f"--paste-from does not take {', '.join(given) or '--workers'} (they are for rendering)")
-    source = Path(args.paste_from)
-    result = paste_split(
-        source.parent,
-        source.name,
-        args.out,
-        args.n,
-        args.backgrounds,
-        args.seed,
-        split=args.split or "train",
+    settings = PasteSettings(
+        source=args.paste_from,
         obj_ids=args.obj_ids,
         width=args.width,
         height=args.height,
-        K=None if args.camera is None else intrinsics_matrix(*args.camera),
+        K=None if args.camera is None else tuple(intrinsics_matrix(*args.camera).flat),
+        split=args.split or "train",
+        seed=args.seed,
         min_objects=args.min_objects,
         max_objects=args.max_objects,
         allow_repeats=args.allow_repeats,
         unit=args.paste_unit or "object",
         scale=args.scale,
         pan=not args.no_pan,
+        backgrounds=args.backgrounds,
         image_format=args.image_format,
-        progress=not args.quiet,
         **({} if args.max_angle is None else {"max_angle": args.max_angle}),  # else the library's default
     )
+    result = paste_split(args.out, settings, args.n, progress=not args.quiet)
     print(f"{result.split_dir}: {counted(result.generated, 'image')} generated, {result.skipped} already complete")
     return 0

@@ -79,7 +79,27 @@ def default_intrinsics(width: int, height: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SynthSettings(SplitNumbering):
-    """Everything that determines a synthetic split's images (recorded in ``synth_config.json``)."""
+    """Everything that determines a synthetic split's images (recorded in ``synth_config.json``).
+
+    Attributes:
+        split: split folder name.
+        seed: random seed; with ``split`` it determines every image.
+        width, height, K: image size and camera, row-major (any 9 numbers, e.g. a ``(3, 3)``
+            array, stored as a tuple; default: :data:`DEFAULT_K`, scaled to the image size by
+            :func:`default_intrinsics`).
+        min_objects, max_objects: range of the number of objects per image.
+        occlusion: ``"normal"`` or ``"heavy"`` (see
+            :data:`~e2e_segpose.synth.scene_sampling.OCCLUSION_PROFILES`).
+        allow_repeats: allow several instances of one object per image.
+        rotations: ``"uniform"`` on SO(3) (the paper) or ``"upright"`` tabletop views
+            (:func:`~e2e_segpose.synth.scene_sampling.upright_rotation`).
+        backgrounds: folder of background images (stored absolute; default: procedural backgrounds).
+        image_format: ``"jpg"`` (quality 95, as BOP's PBR splits) or ``"png"``.
+        images_per_scene: images per BOP scene folder.
+
+    Raises:
+        ValueError: a bad value, naming the field.
+    """
 
     split: str = "train"
     seed: int = 0
@@ -96,7 +116,8 @@ class SynthSettings(SplitNumbering):
     images_per_scene: int = 1000
 
     def __post_init__(self) -> None:
-        self.check_numbering()
+        self.check_split_fields()
+        self.store_as(width=int, height=int, min_objects=int, max_objects=int, allow_repeats=bool)
         if self.width < 8 or self.height < 8:
             raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
         K = default_intrinsics(self.width, self.height) if self.K is None else np.reshape(self.K, (3, 3))
@@ -278,47 +299,23 @@ def _records(
 
 def generate_split(
     out_root: str | Path,
-    split: str = "train",
+    settings: SynthSettings | None = None,
     n: int = 1000,
     objects: Sequence[ObjectModel] | None = None,
     *,
     models_dir: str | Path | None = None,
-    seed: int = 0,
-    width: int = 640,
-    height: int = 480,
-    K: np.ndarray | None = None,
-    min_objects: int = 3,
-    max_objects: int = 8,
-    backgrounds: str | Path | None = None,
-    occlusion: str = "normal",
-    allow_repeats: bool = False,
-    rotations: str = "uniform",
-    image_format: str = "jpg",
-    images_per_scene: int = 1000,
     workers: int = 1,
     flush_every: int = 50,
     progress: bool = True,
 ) -> SynthResult:
-    """Generate (or complete) a synthetic BOP split ``out_root/<split>`` of ``n`` images.
+    """Generate (or complete) a synthetic BOP split ``out_root/<settings.split>`` of ``n`` images.
 
     Args:
         out_root: dataset folder; ``out_root/models`` is written too unless present.
-        split: split folder name.
+        settings: what determines the images (default: ``SynthSettings()``, a ``train`` split).
         n: number of images (image indices ``0 .. n-1``).
         objects: models to render (default: the embedded objects).
         models_dir: a BOP ``models`` folder to render instead (copied to ``out_root/models``).
-        seed: random seed; with ``split`` it determines every image.
-        width, height, K: image size and ``(3, 3)`` camera (default: :data:`DEFAULT_K`,
-            scaled to the image size by :func:`default_intrinsics`).
-        min_objects, max_objects: range of the number of objects per image.
-        backgrounds: folder of background images (default: procedural backgrounds).
-        occlusion: ``"normal"`` or ``"heavy"`` (see
-            :data:`~e2e_segpose.synth.scene_sampling.OCCLUSION_PROFILES`).
-        allow_repeats: allow several instances of one object per image.
-        rotations: ``"uniform"`` on SO(3) (the paper) or ``"upright"`` tabletop views
-            (:func:`~e2e_segpose.synth.scene_sampling.upright_rotation`).
-        image_format: ``"jpg"`` (quality 95, as BOP's PBR splits) or ``"png"``.
-        images_per_scene: images per BOP scene folder.
         workers: processes generating images in parallel (results do not depend on it).
         flush_every: images between two atomic rewrites of the scene JSONs.
         progress: show a tqdm progress bar.
@@ -326,8 +323,9 @@ def generate_split(
     Raises:
         ValueError: bad arguments, or the split exists with different settings or holds more
             than ``n`` images.
-        FileNotFoundError: ``models_dir`` or ``backgrounds`` does not exist.
+        FileNotFoundError: ``models_dir`` or ``settings.backgrounds`` does not exist.
     """
+    settings = SynthSettings() if settings is None else settings
     if n < 1 or workers < 1 or flush_every < 1:
         raise ValueError(f"n, workers and flush_every must be positive, got {n}, {workers}, {flush_every}")
     if objects is not None and models_dir is not None:
@@ -340,17 +338,9 @@ def generate_split(
         raise ValueError("objects must not be empty")
     if len({o.obj_id for o in objects}) != len(objects):
         raise ValueError(f"objects have repeated ids: {[o.obj_id for o in objects]}")
-    settings = SynthSettings(
-        split=split, seed=int(seed), width=int(width), height=int(height),
-        K=None if K is None else tuple(np.asarray(K, dtype=np.float64).reshape(-1)),
-        min_objects=int(min_objects), max_objects=int(max_objects), occlusion=occlusion,
-        allow_repeats=bool(allow_repeats), rotations=rotations, image_format=image_format,
-        images_per_scene=int(images_per_scene),
-        backgrounds=None if backgrounds is None else str(Path(backgrounds).resolve()),
-    )  # fmt: skip
     background_source(settings.backgrounds)  # fail now, in this process, on a bad folder
     out_root = Path(out_root)
-    split_dir = out_root / split
+    split_dir = out_root / settings.split
     check_or_write_config(
         split_dir, {**asdict(settings), "K": list(settings.K), "objects": objects_signature(objects)}
     )
@@ -361,5 +351,5 @@ def generate_split(
         return _records((settings, objects), todo, split_dir, min(workers, max(len(todo), 1)))
 
     return write_split(
-        split_dir, settings, n, records, flush_every=flush_every, desc=f"synth {split}", progress=progress
+        split_dir, settings, n, records, flush_every=flush_every, desc=f"synth {settings.split}", progress=progress
     )

@@ -88,7 +88,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Generator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -229,21 +229,45 @@ def foreground_transform(
 class PasteSettings(SplitNumbering):
     """Everything that determines a pasted split's images (recorded in ``synth_config.json``).
 
-    ``source`` is the source split folder; ``unit`` one of :data:`PASTE_UNITS`; ``scale`` the
-    ``(lo, hi)`` range of the image scale (log-uniform; default ``(0.8, 1.25)`` for objects; a
-    foreground takes ``(1, 1)`` only, see the module docstring); ``max_angle`` the largest
-    in-plane rotation in degrees (uniform in ``[-max_angle, max_angle]``); ``pan=False`` keeps
-    a foreground on its ray instead of moving its centre to a random pixel (objects always
-    move). ``min_objects``, ``max_objects`` and ``allow_repeats`` are the object unit's (a
-    foreground has its source image's instances); the other fields are
-    :class:`~e2e_segpose.synth.generate.SynthSettings`'.
+    :func:`paste_split` fills in what is left ``None`` from the source (:meth:`for_source`) and
+    records the result.
+
+    Attributes:
+        source: the source split folder ``ROOT/SPLIT`` (e.g. ``data/lm/test``: the real LINEMOD
+            images; ``data/ycbv/train_synt``), its models in ``ROOT/models``; recorded absolute.
+        obj_ids: objects to paste (default: those of an existing ``out_root/models``, else every
+            source object with candidates), e.g. ``lmo``'s ``1, 5, 6, 8, 9, 10, 11, 12``.
+        width, height, K: output image size and camera, row-major (default: the size of the
+            first candidate's image, and its camera scaled to the output size).
+        split: output split folder name.
+        seed: random seed; with ``split`` it determines every image.
+        min_objects, max_objects: range of the number of pasted objects per image (``unit="object"``).
+        allow_repeats: allow several instances of one object per image (``unit="object"``).
+        unit: one of :data:`PASTE_UNITS`: paste objects one by one (the LM-O recipe) or the
+            whole foreground of one source image (the YCB-Video recipe, from ``ycbv/train_synt``).
+        scale: ``(lo, hi)`` range of the image scale (log-uniform; default ``(0.8, 1.25)`` for
+            objects; for foregrounds only ``(1, 1)``: no scale is exact for several objects, see
+            the module docstring).
+        max_angle: in-plane rotations are uniform in ``[-max_angle, max_angle]`` degrees.
+        pan: move a foreground's centre to a random pixel (else it stays on its ray; objects
+            always move).
+        min_visib_fract: source instances less visible than this are not cut out (foregrounds:
+            source images without such an instance are not used; their other instances come
+            along however hidden).
+        masks: one of :data:`MASK_SOURCES`.
+        backgrounds: folder of background images, e.g. PASCAL VOC ``JPEGImages`` (stored
+            absolute; default: procedural, :mod:`e2e_segpose.synth.backgrounds`).
+        image_format, images_per_scene: as :class:`~e2e_segpose.synth.generate.SynthSettings`.
+
+    Raises:
+        ValueError: a bad value, naming the field (a scale other than ``(1, 1)`` for foregrounds).
     """
 
     source: str
-    obj_ids: tuple[int, ...]
-    width: int
-    height: int
-    K: tuple[float, ...]  # row-major
+    obj_ids: tuple[int, ...] | None = None  # None: paste_split's choice (for_source)
+    width: int | None = None  # None: the source's (for_source)
+    height: int | None = None
+    K: tuple[float, ...] | None = None  # row-major; None: the source's, scaled (for_source)
     split: str = "train"
     seed: int = 0
     min_objects: int = 3
@@ -260,12 +284,25 @@ class PasteSettings(SplitNumbering):
     images_per_scene: int = 1000
 
     def __post_init__(self) -> None:
-        self.check_numbering()
-        if not self.obj_ids:
+        self.check_split_fields()
+        self.store_as(
+            source=str,
+            obj_ids=lambda ids: tuple(sorted({int(i) for i in ids})),
+            width=int,
+            height=int,
+            min_objects=int,
+            max_objects=int,
+            allow_repeats=bool,
+            max_angle=float,
+            pan=bool,
+            min_visib_fract=float,
+        )
+        if self.obj_ids is not None and not self.obj_ids:
             raise ValueError("obj_ids must not be empty")
-        if self.width < 8 or self.height < 8:
+        if any(side is not None and side < 8 for side in (self.width, self.height)):
             raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
-        object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(np.reshape(self.K, (3, 3))).flat))
+        if self.K is not None:
+            object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(np.reshape(self.K, (3, 3))).flat))
         if not 1 <= self.min_objects <= self.max_objects:
             raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
         if self.unit not in PASTE_UNITS:
@@ -287,6 +324,18 @@ class PasteSettings(SplitNumbering):
             raise ValueError(f"min_visib_fract must be in (0, 1], got {self.min_visib_fract}")
         if self.masks not in MASK_SOURCES:
             raise ValueError(f"masks must be one of {MASK_SOURCES}, got {self.masks!r}")
+
+    def for_source(self, source: PasteSource) -> PasteSettings:
+        """These settings completed by ``source`` (:class:`PasteSource`), as they are recorded: the
+        source folder absolute, its candidates' objects, and where left ``None`` the size of its
+        first candidate's image and that image's camera, scaled to the output size."""
+        K_src, (w_src, h_src) = source.first_camera()
+        width, height = self.width or w_src, self.height or h_src
+        K = self.K
+        if K is None:
+            K = tuple((np.diag([width / w_src, height / h_src, 1.0]) @ K_src).reshape(-1))
+        source_dir = str(source.split_dir.resolve())
+        return replace(self, source=source_dir, obj_ids=source.obj_ids, width=width, height=height, K=K)
 
 
 @dataclass(frozen=True)
@@ -522,6 +571,9 @@ class PasteMaker:
     """
 
     def __init__(self, settings: PasteSettings, source: PasteSource, backgrounds: BackgroundSource | None = None):
+        unset = [name for name in ("obj_ids", "width", "height", "K") if getattr(settings, name) is None]
+        if unset:
+            raise ValueError(f"settings leave {', '.join(unset)} to the source: give settings.for_source(source)")
         absent = sorted(set(settings.obj_ids) - set(source.obj_ids))
         if absent:
             raise ValueError(f"the source has no candidate instances of objects {absent}")
@@ -636,95 +688,45 @@ def _write_models(source: PasteSource, out_models: Path, objects: list[ObjectMod
 
 
 def paste_split(
-    source_root: str | Path,
-    source_split: str,
     out_root: str | Path,
+    settings: PasteSettings,
     n: int,
-    backgrounds: str | Path | None = None,
-    seed: int = 0,
     *,
-    split: str = "train",
-    obj_ids: Sequence[int] | None = None,
-    width: int | None = None,
-    height: int | None = None,
-    K: np.ndarray | None = None,
-    min_objects: int = 3,
-    max_objects: int = 8,
-    allow_repeats: bool = False,
-    unit: str = "object",
-    scale: tuple[float, float] | None = None,
-    max_angle: float = 180.0,
-    pan: bool = True,
-    min_visib_fract: float = 0.5,
-    masks: str = "auto",
     models_subdir: str = "models",
-    image_format: str = "jpg",
-    images_per_scene: int = 1000,
     flush_every: int = 50,
     progress: bool = True,
 ) -> SynthResult:
-    """Generate (or complete) the pasted BOP split ``out_root/<split>`` of ``n`` images.
+    """Generate (or complete) the pasted BOP split ``out_root/<settings.split>`` of ``n`` images.
 
     Args:
-        source_root, source_split: the source dataset folder and split (e.g. ``data/lm``,
-            ``test``: the real LINEMOD images; ``data/ycbv``, ``train_synt``).
         out_root: dataset folder of the output; ``out_root/models`` is written unless present.
+        settings: what determines the images, the source split among them; what it leaves
+            ``None`` is the source's (:meth:`PasteSettings.for_source`).
         n: number of images (image indices ``0 .. n-1``).
-        backgrounds: folder of background images, e.g. PASCAL VOC ``JPEGImages`` (default:
-            procedural, :mod:`e2e_segpose.synth.backgrounds`).
-        seed: random seed; with ``split`` it determines every image.
-        split: output split folder name.
-        obj_ids: objects to paste (default: those of an existing ``out_root/models``, else every
-            source object with candidates), e.g. ``lmo``'s ``1, 5, 6, 8, 9, 10, 11, 12``.
-        width, height, K: output image size and ``(3, 3)`` camera (default: the size of the first
-            candidate's image, and its camera scaled to the output size).
-        min_objects, max_objects: range of the number of pasted objects per image (``unit="object"``).
-        allow_repeats: allow several instances of one object per image (``unit="object"``).
-        unit: one of :data:`PASTE_UNITS`: paste objects one by one (the LM-O recipe) or the
-            whole foreground of one source image (the YCB-Video recipe, from ``ycbv/train_synt``).
-        scale: ``(lo, hi)`` range of the image scale (log-uniform; default ``(0.8, 1.25)`` for
-            objects; for foregrounds only ``(1, 1)``: no scale is exact for several objects).
-        max_angle: in-plane rotations are uniform in ``[-max_angle, max_angle]`` degrees.
-        pan: move a foreground's centre to a random pixel (else it stays on its ray; objects
-            always move).
-        min_visib_fract: source instances less visible than this are not cut out (foregrounds:
-            source images without such an instance are not used; their other instances come
-            along however hidden).
-        masks: one of :data:`MASK_SOURCES`.
-        models_subdir: the source's models folder.
-        image_format, images_per_scene, flush_every, progress: as
-            :func:`e2e_segpose.synth.generate.generate_split`.
+        models_subdir: the source's models folder, beside the source split.
+        flush_every, progress: as :func:`e2e_segpose.synth.generate.generate_split`.
 
     Raises:
-        ValueError: bad arguments (a scale other than ``(1, 1)`` for foregrounds), a source
-            without candidates, an output split equal to the source, or one made with other
-            settings or holding more than ``n`` images.
-        FileNotFoundError: the source split or models, or ``backgrounds``, do not exist.
+        ValueError: bad arguments, a source without candidates, an output split equal to the
+            source, or one made with other settings or holding more than ``n`` images.
+        FileNotFoundError: the source split or models, or ``settings.backgrounds``, do not exist.
     """
     if n < 1 or flush_every < 1:
         raise ValueError(f"n and flush_every must be positive, got {n} and {flush_every}")
     out_root = Path(out_root)
-    split_dir = out_root / split
-    source_dir = Path(source_root) / source_split
+    split_dir = out_root / settings.split
+    source_dir = Path(settings.source)
     if split_dir.resolve() == source_dir.resolve():
         raise ValueError(f"the output split {split_dir} is the source split; use another --out or --split")
     source = PasteSource(
-        source_root, source_split, _output_ids(out_root / "models", obj_ids),
-        min_visib_fract=min_visib_fract, masks=masks, models_subdir=models_subdir,
-    )  # fmt: skip
-    K_src, (w_src, h_src) = source.first_camera()
-    width, height = int(width or w_src), int(height or h_src)
-    if K is None:
-        K = np.diag([width / w_src, height / h_src, 1.0]) @ K_src
-    settings = PasteSettings(
-        source=str(source_dir.resolve()), obj_ids=source.obj_ids, width=width, height=height,
-        K=tuple(np.asarray(K, dtype=np.float64).reshape(-1)), split=split, seed=int(seed),
-        min_objects=int(min_objects), max_objects=int(max_objects), allow_repeats=bool(allow_repeats),
-        unit=unit, scale=None if scale is None else tuple(scale), max_angle=float(max_angle), pan=bool(pan),
-        min_visib_fract=float(min_visib_fract), masks=masks,
-        backgrounds=None if backgrounds is None else str(Path(backgrounds).resolve()),
-        image_format=image_format, images_per_scene=int(images_per_scene),
-    )  # fmt: skip
+        source_dir.parent,
+        source_dir.name,
+        _output_ids(out_root / "models", settings.obj_ids),
+        min_visib_fract=settings.min_visib_fract,
+        masks=settings.masks,
+        models_subdir=models_subdir,
+    )
+    settings = settings.for_source(source)
     maker = PasteMaker(settings, source)  # fails now on a bad backgrounds folder
     objects = [source.models[i] for i in settings.obj_ids]
     record: dict[str, Any] = {
@@ -742,7 +744,7 @@ def paste_split(
 
     try:
         return write_split(
-            split_dir, settings, n, records, flush_every=flush_every, desc=f"paste {split}", progress=progress
+            split_dir, settings, n, records, flush_every=flush_every, desc=f"paste {settings.split}", progress=progress
         )
     finally:
         source.close()

@@ -54,16 +54,30 @@ class SplitNumbering:
     """What the settings of a generated split share (``generate.SynthSettings``, ``paste.PasteSettings``):
     the camera, per-image seeds and the numbering of images into scenes.
 
-    Reads the ``split``, ``seed``, ``K`` (row-major), ``image_format`` and ``images_per_scene``
-    fields of the frozen dataclass it is mixed into; the helpers of this module take either
-    settings as a ``SplitNumbering``.
+    Reads the ``split``, ``seed``, ``K`` (row-major), ``backgrounds``, ``image_format`` and
+    ``images_per_scene`` fields of the frozen dataclass it is mixed into; the helpers of this
+    module take either settings as a ``SplitNumbering``.
     """
 
     split: str
     seed: int
     K: tuple[float, ...] | None
+    backgrounds: str | None
     image_format: str
     images_per_scene: int
+
+    def store_as(self, **kinds: Callable[[Any], Any]) -> None:
+        """Store each named field converted by its function (``seed=int``...), as JSON writes it; ``None`` stays."""
+        for name, kind in kinds.items():
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, kind(value))
+
+    def check_split_fields(self) -> None:
+        """Store ``seed`` and ``images_per_scene`` as ints and ``backgrounds`` as an absolute path, then
+        :meth:`check_numbering`."""
+        self.store_as(seed=int, images_per_scene=int, backgrounds=lambda folder: str(Path(folder).resolve()))
+        self.check_numbering()
 
     def check_numbering(self) -> None:
         """Raise ``ValueError`` for a negative seed, a split that is not a plain folder name, an unknown

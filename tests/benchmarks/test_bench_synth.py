@@ -102,7 +102,7 @@ def test_bench_synth_images(benchmark, maker, scenes, out_dir, mode):
 def test_bench_synth_split(benchmark, objects, tmp_path_factory):
     def run():
         out = tmp_path_factory.mktemp("bench-split")
-        return generate_split(out, n=20, objects=objects, min_objects=5, max_objects=5, progress=False)
+        return generate_split(out, SETTINGS, n=20, objects=objects, progress=False)
 
     result = benchmark.pedantic(run, rounds=2, warmup_rounds=0)
     assert result.generated == 20

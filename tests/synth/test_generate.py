@@ -100,7 +100,7 @@ def test_interrupted_run_keeps_complete_images_and_resumes(ref_split, tmp_path, 
 
     monkeypatch.setattr(ImageMaker, "_render", dies_at_3)
     with pytest.raises(KeyboardInterrupt):
-        generate_split(out, n=N, seed=3, width=W, height=H, image_format="png", progress=False)
+        generate_split(out, SynthSettings(seed=3, width=W, height=H, image_format="png"), n=N, progress=False)
     monkeypatch.setattr(ImageMaker, "_render", real_render)
     # images 0 and 1 were recorded; image 2's files were written but never recorded
     assert (out / "train/000000/rgb/000002.png").is_file()
@@ -183,7 +183,7 @@ def test_a_split_holding_more_images_than_asked_for_is_refused(ref_split, tmp_pa
 def test_files_get_the_users_umask(tmp_path):
     old = os.umask(0o022)
     try:
-        generate_split(tmp_path, n=1, seed=3, width=W, height=H, image_format="png", progress=False)
+        generate_split(tmp_path, SynthSettings(seed=3, width=W, height=H, image_format="png"), n=1, progress=False)
     finally:
         os.umask(old)
     modes = {str(p.relative_to(tmp_path)): stat.S_IMODE(p.stat().st_mode) for p in tmp_path.rglob("*") if p.is_file()}
@@ -202,7 +202,7 @@ def test_damaged_or_partial_files_are_regenerated(ref_split, tmp_path):
     gt = json.loads((scene / "scene_gt.json").read_text())
     del gt["2"]  # annotation lost
     (scene / "scene_gt.json").write_text(json.dumps(gt))
-    result = generate_split(out, n=N, seed=3, width=W, height=H, image_format="png", progress=False)
+    result = generate_split(out, SynthSettings(seed=3, width=W, height=H, image_format="png"), n=N, progress=False)
     assert (result.generated, result.skipped) == (3, 3)
     assert _files(out) == _files(ref_split)
 

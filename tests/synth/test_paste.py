@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from itertools import permutations
 from pathlib import Path
 
@@ -20,9 +21,10 @@ from e2e_segpose.cli import main
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.geometry import intrinsics_matrix, project_points, random_rotation
 from e2e_segpose.synth import paste as paste_module
-from e2e_segpose.synth.generate import generate_split
+from e2e_segpose.synth.generate import SynthSettings, generate_split
 from e2e_segpose.synth.paste import PasteMaker, PasteSettings, PasteSource, paste_split, paste_transform
 from e2e_segpose.synth.render import Renderer
+from e2e_segpose.synth.split_writer import SynthResult
 
 W, H, N = 160, 120, 6
 K_SRC = intrinsics_matrix(220.0, 222.0, 79.5, 59.5)
@@ -38,6 +40,11 @@ def _files(root: Path, skip: tuple[str, ...] = ()) -> dict[str, bytes]:
     }
 
 
+def _paste(root: Path, out: Path, n: int, source_split: str = "train", **settings) -> SynthResult:
+    """``paste_split`` of ``n`` images from ``root/source_split`` into ``out``, no progress bar."""
+    return paste_split(out, PasteSettings(source=str(root / source_split), **settings), n, progress=False)
+
+
 def _homography(Hm: np.ndarray, uv: np.ndarray) -> np.ndarray:
     xyw = np.concatenate([uv, np.ones((len(uv), 1))], axis=1) @ Hm.T
     return xyw[:, :2] / xyw[:, 2:]
@@ -47,8 +54,8 @@ def _homography(Hm: np.ndarray, uv: np.ndarray) -> np.ndarray:
 def source(tmp_path_factory) -> Path:
     """``root/train``: 16 rendered 160x120 images of one embedded object each."""
     root = tmp_path_factory.mktemp("paste_source")
-    generate_split(root, "train", n=16, width=W, height=H, K=K_SRC, min_objects=1, max_objects=1, seed=5,
-                   image_format="png", progress=False)  # fmt: skip
+    settings = SynthSettings(seed=5, width=W, height=H, K=K_SRC, min_objects=1, max_objects=1, image_format="png")
+    generate_split(root, settings, n=16, progress=False)
     return root
 
 
@@ -64,7 +71,7 @@ def _maker(out: Path, source: Path, min_visib_fract: float) -> PasteMaker:
 def pasted(source, tmp_path_factory) -> tuple[Path, PasteMaker]:
     """The pasted split (one uninterrupted run) and a maker of the same images."""
     out = tmp_path_factory.mktemp("pasted")
-    result = paste_split(source, "train", out, progress=False, **PASTE)
+    result = _paste(source, out, **PASTE)
     assert (result.generated, result.skipped) == (N, 0)
     return out, _maker(out, source, min_visib_fract=1.0)
 
@@ -73,8 +80,8 @@ def pasted(source, tmp_path_factory) -> tuple[Path, PasteMaker]:
 def scenes(tmp_path_factory) -> Path:
     """``root/train``: 6 rendered 160x120 images of 3 or 4 occluding embedded objects each."""
     root = tmp_path_factory.mktemp("paste_scenes")
-    generate_split(root, "train", n=6, width=W, height=H, K=K_SRC, min_objects=3, max_objects=4, seed=7,
-                   image_format="png", progress=False)  # fmt: skip
+    settings = SynthSettings(seed=7, width=W, height=H, K=K_SRC, min_objects=3, max_objects=4, image_format="png")
+    generate_split(root, settings, n=6, progress=False)
     return root
 
 
@@ -82,7 +89,7 @@ def scenes(tmp_path_factory) -> Path:
 def foregrounds(scenes, tmp_path_factory) -> tuple[Path, PasteMaker]:
     """Whole foregrounds of ``scenes`` pasted with random turns (in-plane and pan), and their maker."""
     out = tmp_path_factory.mktemp("foregrounds")
-    paste_split(scenes, "train", out, progress=False, **FOREGROUNDS)
+    _paste(scenes, out, **FOREGROUNDS)
     return out, _maker(out, scenes, min_visib_fract=0.5)
 
 
@@ -182,10 +189,10 @@ def test_later_pastes_occlude_earlier_ones(pasted):
 def test_deterministic_per_seed(pasted, source, tmp_path):
     out, _ = pasted
     again = tmp_path / "again"
-    paste_split(source, "train", again, progress=False, **PASTE)
+    _paste(source, again, **PASTE)
     assert _files(again) == _files(out)
     other = tmp_path / "other"
-    paste_split(source, "train", other, progress=False, **{**PASTE, "n": 1, "seed": 1})
+    _paste(source, other, **{**PASTE, "n": 1, "seed": 1})
     rgb = "train/000000/rgb/000000.png"
     assert (other / rgb).read_bytes() != (out / rgb).read_bytes()
 
@@ -202,14 +209,14 @@ def test_an_interrupted_run_resumes_to_the_same_files(pasted, source, tmp_path, 
 
     monkeypatch.setattr(PasteMaker, "write", dies_at_3)
     with pytest.raises(KeyboardInterrupt):
-        paste_split(source, "train", cut, progress=False, **PASTE)
+        _paste(source, cut, **PASTE)
     monkeypatch.setattr(PasteMaker, "write", real_write)
     assert BopDataset(cut, "train").image_ids == [(0, 0), (0, 1), (0, 2)]
-    result = paste_split(source, "train", cut, progress=False, **PASTE)
+    result = _paste(source, cut, **PASTE)
     assert (result.generated, result.skipped) == (N - 3, 3)
     assert _files(cut) == _files(out)
     with pytest.raises(ValueError, match="other settings"):
-        paste_split(source, "train", cut, progress=False, **{**PASTE, "max_angle": 30.0})
+        _paste(source, cut, **{**PASTE, "max_angle": 30.0})
 
 
 def test_the_config_records_no_rotations_and_a_config_that_did_still_resumes(pasted, source, tmp_path):
@@ -220,11 +227,11 @@ def test_the_config_records_no_rotations_and_a_config_that_did_still_resumes(pas
     shutil.copytree(out, older)
     path = older / "train" / "synth_config.json"
     path.write_text(json.dumps({"rotations": "uniform", **config}))  # as earlier versions wrote it
-    result = paste_split(source, "train", older, progress=False, **PASTE)
+    result = _paste(source, older, **PASTE)
     assert (result.generated, result.skipped) == (0, N)
     path.write_text(json.dumps({**config, "rotations": "upright"}))
     with pytest.raises(ValueError, match=r"other settings \(rotations differ\)"):
-        paste_split(source, "train", older, progress=False, **PASTE)
+        _paste(source, older, **PASTE)
 
 
 def test_without_mask_visib_the_masks_are_rendered_from_the_poses(pasted, source, tmp_path):
@@ -233,32 +240,32 @@ def test_without_mask_visib_the_masks_are_rendered_from_the_poses(pasted, source
     shutil.copytree(source, bare)
     for folder in (bare / "train").glob("*/mask_visib"):
         shutil.rmtree(folder)
-    paste_split(bare, "train", tmp_path / "out", progress=False, **PASTE)
+    _paste(bare, tmp_path / "out", **PASTE)
     # the synthetic source's masks are its renderer's: rendering them again gives the same split
     assert _files(tmp_path / "out", skip=("synth_config.json",)) == _files(out, skip=("synth_config.json",))
     with pytest.raises(FileNotFoundError, match="mask_visib"):
-        paste_split(bare, "train", tmp_path / "strict", progress=False, **{**PASTE, "masks": "visib"})
+        _paste(bare, tmp_path / "strict", **{**PASTE, "masks": "visib"})
 
 
 def test_an_existing_models_folder_chooses_the_objects(source, tmp_path):
     root = tmp_path / "lmo_like"
-    paste_split(source, "train", root, n=1, split="first", obj_ids=[3, 5], min_visib_fract=1.0, progress=False)
+    _paste(source, root, n=1, split="first", obj_ids=[3, 5], min_visib_fract=1.0)
     assert sorted(json.loads((root / "models" / "models_info.json").read_text())) == ["3", "5"]
-    paste_split(source, "train", root, n=2, split="second", min_visib_fract=1.0, progress=False)
+    _paste(source, root, n=2, split="second", min_visib_fract=1.0)
     assert {i.obj_id for s in BopDataset(root, "second") for i in s.instances} == {3, 5}
     with pytest.raises(ValueError, match="other objects"):
-        paste_split(source, "train", root, n=1, split="third", obj_ids=[1, 3, 5], min_visib_fract=1.0, progress=False)
+        _paste(source, root, n=1, split="third", obj_ids=[1, 3, 5], min_visib_fract=1.0)
 
 
 def test_bad_input_is_named(source, tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        paste_split(source, "nowhere", tmp_path / "a", n=1, progress=False)
+        _paste(source, tmp_path / "a", n=1, source_split="nowhere")
     with pytest.raises(ValueError, match=r"objects \[99\] are not in"):
-        paste_split(source, "train", tmp_path / "b", n=1, obj_ids=[99], progress=False)
+        _paste(source, tmp_path / "b", n=1, obj_ids=[99])
     with pytest.raises(ValueError, match="is the source split"):
-        paste_split(source, "train", source, n=1, progress=False)
+        _paste(source, source, n=1)
     with pytest.raises(ValueError, match="scale"):
-        paste_split(source, "train", tmp_path / "c", n=1, scale=(1.2, 0.8), progress=False)
+        _paste(source, tmp_path / "c", n=1, scale=(1.2, 0.8))
 
 
 def test_synth_paste_from_writes_the_same_split_as_the_library(pasted, source, tmp_path, capsys, monkeypatch):
@@ -279,7 +286,9 @@ def test_synth_paste_from_writes_the_same_split_as_the_library(pasted, source, t
     ]
     argv += ["--quiet"]
     library_call = paste_module.paste_split  # the fixture's call also asked for wholly visible sources only
-    monkeypatch.setattr(paste_module, "paste_split", lambda *a, **k: library_call(*a, **k, min_visib_fract=1.0))
+    monkeypatch.setattr(
+        paste_module, "paste_split", lambda out, s, n, **k: library_call(out, replace(s, min_visib_fract=1.0), n, **k)
+    )
     assert main(argv) == 0, capsys.readouterr().err
     assert _files(cli_out) == _files(out)
     assert main([*argv, "--heldout"]) == 2
@@ -365,7 +374,7 @@ def test_foreground_keeps_the_source_occlusions(foregrounds, scenes):
 
 def test_a_foreground_without_a_turn_is_the_source_foreground(scenes, tmp_path):
     out = tmp_path / "same"
-    paste_split(scenes, "train", out, progress=False, **{**FOREGROUNDS, "n": 3, "max_angle": 0.0, "pan": False})
+    _paste(scenes, out, **{**FOREGROUNDS, "n": 3, "max_angle": 0.0, "pan": False})
     maker = _maker(out, scenes, min_visib_fract=0.5)
     for got, was, Hm in _foreground_images(out, maker, scenes):
         np.testing.assert_allclose(Hm, np.eye(3), atol=1e-12)
@@ -380,13 +389,13 @@ def test_a_foreground_without_a_turn_is_the_source_foreground(scenes, tmp_path):
 
 def test_foregrounds_refuse_a_scale_and_a_resume_in_another_unit(scenes, tmp_path):
     with pytest.raises(ValueError, match=r"scale must be \(1, 1\) when pasting whole foregrounds"):
-        paste_split(scenes, "train", tmp_path / "a", progress=False, **{**FOREGROUNDS, "scale": (0.8, 1.25)})
+        _paste(scenes, tmp_path / "a", **{**FOREGROUNDS, "scale": (0.8, 1.25)})
     assert not (tmp_path / "a").exists()
     with pytest.raises(ValueError, match="pan=False is for pasting whole foregrounds"):
-        paste_split(scenes, "train", tmp_path / "b", n=1, pan=False, progress=False)
-    paste_split(scenes, "train", tmp_path / "c", n=1, progress=False)  # objects
+        _paste(scenes, tmp_path / "b", n=1, pan=False)
+    _paste(scenes, tmp_path / "c", n=1)  # objects
     with pytest.raises(ValueError, match=r"other settings \(.*unit"):
-        paste_split(scenes, "train", tmp_path / "c", progress=False, **{**FOREGROUNDS, "n": 1})
+        _paste(scenes, tmp_path / "c", **{**FOREGROUNDS, "n": 1})
 
 
 def test_synth_paste_unit_foreground_writes_the_same_split_as_the_library(foregrounds, scenes, tmp_path, capsys):
