@@ -18,49 +18,12 @@ For YCB-Video the paper pastes the whole foreground of each synthetic image (BOP
 
 Any BOP split can be the source for either.
 
-**Masks.** The instances cut out of a source image are cut by their ``mask_visib`` files, or,
-where one of them has none (or with ``masks="render"``), by their visible parts in a render of
-all the image's annotated instances from their poses (the paper: "the mask inferred from the
-ground-truth pose"), clipped to the source image; their ``visib_fract`` is then the visible
-part of the whole rendered silhouette.
-
-**The pose of a pasted object.** A pasted object is drawn with a scale ``s``, an in-plane angle
-``a`` and the output pixel ``c`` its origin moves to. With the source camera ``K_s``, the output
-camera ``K_o``, the source pose ``(R, t)``, its viewing ray ``r = t / |t|`` and the new one
-``r' ~ K_o^-1 [c, 1]``, :func:`paste_transform` writes::
-
-    A = Rot(r -> z)                          turn the camera to look at the object along its ray
-    B = Rot(z -> r') @ Rot(z, a)             spin about that axis, turn to look along the new ray
-    R' = B A R,  t' = B A t / s              the written pose: on ray r', at distance |t| / s
-    H = K_o B diag(s, s, 1) A K_s^-1         the warp of the patch, source to output pixels
-
-``Rot(u -> v)`` is the smallest rotation taking ``u`` to ``v``. ``A`` and ``B`` turn the camera
-about its centre, so ``K_o B A K_s^-1`` maps the image of every point of the object exactly (a
-homography, whatever the depths): the in-plane rotation and the move add no error, and the
-object keeps the side it showed the camera (shifting ``t`` at a fixed ``R`` instead would turn
-it against its patch by the angle between the two rays, up to half the field of view). The one
-approximation is the scale: in the turned camera ``diag(s, s, 1)`` enlarges the image ``s``
-times about the object's centre, which moving the object to distance ``|t| / s`` does exactly
-only for the points in the plane through its origin across the ray (weak perspective); a
-point at distance ``d`` along the ray and ``x`` across it from the origin lands off by about
-``f s |1 - s| |x d| / |t|^2`` pixels (``f`` the focal length; 10 cm and 10 cm, ``s = 1.25``,
-``f = 572``, ``|t| = 0.8`` m: 2.8 px). Scaling in the turned camera rather than about the
-patch in the image keeps that error the same wherever the object is. ``s = 1``, ``a = 0`` and
-``c`` the old projection give the identity (same camera); positive ``a`` turns the image
-clockwise. ``tests/data/test_paste.py`` measures the error on the projected keypoints.
-
-**The pose of a pasted foreground.** A foreground is not scaled: it is turned with the camera
-alone, so that its centre (the mean of its mask's pixels, source pixel ``p``, ray
-``r ~ K_s^-1 [p, 1]``) moves to the output pixel ``c`` (uniform, as above; with ``pan=False``
-it stays on its ray, ``c ~ K_o r``) and the image spins by ``a`` about it. With ``A`` and ``B``
-as above for that ray, :func:`foreground_transform` gives ``Q = B A``, every instance's pose
-becomes ``R' = Q R``, ``t' = Q t`` and the foreground is warped by ``H = K_o Q K_s^-1``: exact
-for every point whatever its depth (a camera turning about its centre), so the instances keep
-their relative poses and their mutual occlusions. A scale is not offered (``scale`` must stay
-``(1, 1)``): the scale above is exact only in the plane across one object's ray, and moving
-each object to ``t / s`` keeps it on its ray, at the same image position, where enlarging the
-image about the foreground's centre moves it outward; for several objects at different depths
-and positions no single warp agrees with the moved poses.
+The job is split three ways: :mod:`e2e_segpose.synth.paste_source` finds the candidate
+instances of the source split and cuts them out (by their masks, or rendered ones);
+:mod:`e2e_segpose.synth.paste_transforms` gives the pose of a pasted object or foreground and the
+homography of its patch, exact for the camera turns, approximate only for a scale; this module
+draws each image's pastes, composites them (:class:`PasteMaker`) and writes the split
+(:func:`paste_split`, with :mod:`e2e_segpose.synth.split_writer`).
 
 **Occlusion.** The pastes of an image are composited far to near (by the new depth
 ``t'_z``), so a later paste occludes the earlier ones, consistently with the depths; the
@@ -86,7 +49,6 @@ must be those objects', and by default they choose them: pasting into ``lmo``'s 
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Generator, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -96,14 +58,14 @@ import cv2
 import numpy as np
 
 from e2e_segpose.data.bop_files import atomic_write_bytes, read_json, write_json_atomic
-from e2e_segpose.data.bop_models import read_models
-from e2e_segpose.data.bop_scene import GtRecord, ImageRecord, gt_info_entry, read_scene, scene_dirs
+from e2e_segpose.data.bop_scene import gt_info_entry
 from e2e_segpose.data.checks import check_intrinsics
-from e2e_segpose.data.image_io import read_image, read_mask
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.synth.backgrounds import BackgroundSource, background_source
-from e2e_segpose.synth.render import Renderer, Silhouette
+from e2e_segpose.synth.paste_source import MASK_SOURCES, Cutout, PasteSource
+from e2e_segpose.synth.paste_transforms import foreground_transform, paste_transform
+from e2e_segpose.synth.render import Silhouette
 from e2e_segpose.synth.split_writer import (
     SplitNumbering,
     SynthResult,
@@ -117,21 +79,13 @@ from e2e_segpose.synth.split_writer import (
 )
 
 __all__ = [
-    "MASK_SOURCES",
     "PASTE_UNITS",
     "PasteSettings",
     "Paste",
     "PastedImage",
-    "PasteSource",
     "PasteMaker",
-    "foreground_transform",
-    "paste_transform",
     "paste_split",
 ]
-
-MASK_SOURCES = ("auto", "visib", "render")
-"""Where a source instance's mask comes from: ``mask_visib`` if present else rendered, always
-``mask_visib``, always rendered from the pose."""
 
 PASTE_UNITS = ("object", "foreground")
 """What one paste is: one annotated instance, or the whole foreground of one source image."""
@@ -141,88 +95,6 @@ _DEFAULT_SCALE = {"object": (0.8, 1.25), "foreground": (1.0, 1.0)}
 
 _PLACEMENT_MARGIN = 0.05
 """New object positions are uniform in the image less this fraction of its size on each side."""
-
-
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """``(3, 3)`` rotation by ``angle`` radians about the unit ``axis (3,)``."""
-    return cv2.Rodrigues(np.asarray(axis, dtype=np.float64).reshape(3, 1) * float(angle))[0]
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest ``(3, 3)`` rotation taking unit vector ``a`` to unit vector ``b``."""
-    axis = np.cross(a, b)
-    sin = float(np.linalg.norm(axis))
-    if sin < 1e-15:
-        return np.eye(3)  # the rays coincide (they are never opposite: both look forward)
-    return _rotation(axis / sin, float(np.arctan2(sin, float(a @ b))))
-
-
-def _camera_turns(
-    ray: np.ndarray, K_out: np.ndarray, angle: float, centre: Sequence[float]
-) -> tuple[np.ndarray, np.ndarray]:
-    """``A = Rot(ray -> z)`` and ``B = Rot(z -> r') @ Rot(z, angle)`` of the module docstring, ``(3, 3)`` each.
-
-    ``ray (3,)`` is a unit vector, ``angle`` in degrees, ``centre (2,)`` the output pixel of ``r'``.
-    """
-    z = np.array([0.0, 0.0, 1.0])
-    target = np.linalg.solve(K_out, [float(centre[0]), float(centre[1]), 1.0])
-    to_axis = _rotation_between(ray, z)
-    from_axis = _rotation_between(z, target / np.linalg.norm(target)) @ _rotation(z, np.radians(angle))
-    return to_axis, from_axis
-
-
-def paste_transform(
-    K_src: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    K_out: np.ndarray,
-    scale: float,
-    angle: float,
-    centre: Sequence[float],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The pose of a pasted object and the warp of its patch (the model of the module docstring).
-
-    Args:
-        K_src, K_out: ``(3, 3)`` source and output cameras.
-        R, t: ``(3, 3)``, ``(3,)`` source pose (metres, ``t_z > 0``).
-        scale: image scale ``s > 0`` (the object moves to distance ``|t| / s``).
-        angle: in-plane rotation in degrees (clockwise in the image).
-        centre: ``(2,)`` output pixel the projection of the object's origin moves to.
-
-    Returns:
-        ``R' (3, 3)``, ``t' (3,)`` and ``H (3, 3)``, the homography from source to output pixels.
-    """
-    K_src, K_out = check_intrinsics(K_src, "K_src"), check_intrinsics(K_out, "K_out")
-    t = np.asarray(t, dtype=np.float64)
-    if t.shape != (3,) or not t[2] > 0 or not scale > 0:
-        raise ValueError(f"need t (3,) with t_z > 0 and scale > 0, got t {t.tolist()} and scale {scale}")
-    to_axis, from_axis = _camera_turns(t / np.linalg.norm(t), K_out, angle, centre)
-    Q = from_axis @ to_axis
-    H = K_out @ from_axis @ np.diag([scale, scale, 1.0]) @ to_axis @ np.linalg.inv(K_src)
-    return Q @ np.asarray(R, dtype=np.float64), Q @ t / scale, H / H[2, 2]
-
-
-def foreground_transform(
-    K_src: np.ndarray, pixel: Sequence[float], K_out: np.ndarray, angle: float, centre: Sequence[float]
-) -> tuple[np.ndarray, np.ndarray]:
-    """The camera turn of a pasted foreground (the module docstring): exact for every instance.
-
-    Args:
-        K_src, K_out: ``(3, 3)`` source and output cameras.
-        pixel: ``(2,)`` source pixel of the foreground's centre.
-        angle: in-plane rotation in degrees about it (clockwise in the image).
-        centre: ``(2,)`` output pixel it moves to.
-
-    Returns:
-        ``Q (3, 3)``, the rotation of every pose (``R' = Q R``, ``t' = Q t``), and ``H (3, 3)``,
-        the homography ``K_out Q K_src^-1`` from source to output pixels.
-    """
-    K_src, K_out = check_intrinsics(K_src, "K_src"), check_intrinsics(K_out, "K_out")
-    ray = np.linalg.solve(K_src, [float(pixel[0]), float(pixel[1]), 1.0])
-    to_axis, from_axis = _camera_turns(ray / np.linalg.norm(ray), K_out, angle, centre)
-    Q = from_axis @ to_axis
-    H = K_out @ Q @ np.linalg.inv(K_src)
-    return Q, H / H[2, 2]
 
 
 @dataclass(frozen=True)
@@ -247,14 +119,14 @@ class PasteSettings(SplitNumbering):
             whole foreground of one source image (the YCB-Video recipe, from ``ycbv/train_synt``).
         scale: ``(lo, hi)`` range of the image scale (log-uniform; default ``(0.8, 1.25)`` for
             objects; for foregrounds only ``(1, 1)``: no scale is exact for several objects, see
-            the module docstring).
+            :mod:`e2e_segpose.synth.paste_transforms`).
         max_angle: in-plane rotations are uniform in ``[-max_angle, max_angle]`` degrees.
         pan: move a foreground's centre to a random pixel (else it stays on its ray; objects
             always move).
         min_visib_fract: source instances less visible than this are not cut out (foregrounds:
             source images without such an instance are not used; their other instances come
             along however hidden).
-        masks: one of :data:`MASK_SOURCES`.
+        masks: one of :data:`~e2e_segpose.synth.paste_source.MASK_SOURCES`.
         backgrounds: folder of background images, e.g. PASCAL VOC ``JPEGImages`` (stored
             absolute; default: procedural, :mod:`e2e_segpose.synth.backgrounds`).
         image_format, images_per_scene: as :class:`~e2e_segpose.synth.generate.SynthSettings`.
@@ -339,137 +211,6 @@ class PasteSettings(SplitNumbering):
 
 
 @dataclass(frozen=True)
-class _Cutout:
-    """A patch of a source image: ``rgb (h, w, 3)`` uint8 at source pixel ``(x0, y0)`` and the
-    disjoint masks ``(n, h, w)`` bool of the ``n`` instances it shows (one for an object paste),
-    instance ``k`` showing the fraction ``visib_fracts[k]`` of its object."""
-
-    x0: int
-    y0: int
-    rgb: np.ndarray
-    masks: np.ndarray
-    visib_fracts: tuple[float, ...]
-
-    def centre(self) -> tuple[float, float]:
-        """``(x, y)`` source pixel of the mean of the masks' pixels."""
-        rows, cols = np.nonzero(self.masks.any(axis=0))
-        return self.x0 + float(cols.mean()), self.y0 + float(rows.mean())
-
-
-class PasteSource:
-    """The instances of a BOP split that can be cut out, per object id.
-
-    Args:
-        root: the source dataset folder (holds ``models_subdir`` and ``split``).
-        split: the source split folder name.
-        obj_ids: objects to take (default: every object with a candidate instance).
-        min_visib_fract: candidates are the instances at least this visible (``scene_gt_info.json``).
-        masks: one of :data:`MASK_SOURCES`.
-        models_subdir: the models folder (rendered masks and the output's ``models``).
-
-    Raises:
-        FileNotFoundError: the split, a scene file or the models are missing.
-        ValueError: no candidate at all, or none of one of ``obj_ids`` (naming it).
-    """
-
-    def __init__(
-        self,
-        root: str | Path,
-        split: str,
-        obj_ids: Sequence[int] | None = None,
-        *,
-        min_visib_fract: float = 0.5,
-        masks: str = "auto",
-        models_subdir: str = "models",
-    ) -> None:
-        if masks not in MASK_SOURCES:
-            raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
-        self.root, self.split_dir, self.masks = Path(root), Path(root) / split, masks
-        self.models_dir = self.root / models_subdir
-        self.models = {o.obj_id: o for o in read_models(self.models_dir)}
-        wanted = None if obj_ids is None else sorted({int(i) for i in obj_ids})
-        unknown = sorted(set(wanted or ()) - set(self.models))
-        if unknown:
-            raise ValueError(f"objects {unknown} are not in {self.models_dir} (it has {sorted(self.models)})")
-        self.items: dict[int, list[tuple[ImageRecord, GtRecord]]] = {}
-        for scene in scene_dirs(self.split_dir):
-            for rec in read_scene(scene):
-                for gt in rec.gts:
-                    if (wanted is None or gt.obj_id in wanted) and gt.visib_fract >= min_visib_fract:
-                        self.items.setdefault(gt.obj_id, []).append((rec, gt))
-        missing = [i for i in wanted or () if i not in self.items]
-        if missing or not self.items:
-            raise ValueError(
-                f"{self.split_dir} has no instance of objects {missing or 'any'} with visib_fract >= {min_visib_fract}"
-            )
-        self.obj_ids = tuple(sorted(self.items))
-        self._renderers: dict[tuple[int, int], Renderer] = {}
-
-    def foregrounds(self, obj_ids: Sequence[int]) -> list[tuple[ImageRecord, tuple[GtRecord, ...]]]:
-        """The images with a candidate instance of ``obj_ids``, each with all its instances of them.
-
-        Sorted by ``(scene_id, im_id)``.
-        """
-        wanted = {int(i) for i in obj_ids}
-        records = {(r.scene_id, r.im_id): r for i in sorted(wanted) for r, _ in self.items.get(i, ())}
-        return [(rec, tuple(g for g in rec.gts if g.obj_id in wanted)) for _, rec in sorted(records.items())]
-
-    def signature(self, unit: str = "object") -> dict[str, int]:
-        """The number of instances a paste ``unit`` takes from and a CRC-32 of their list (scene,
-        image, instance, object): the candidates, or all instances of the foregrounds."""
-        if unit == "object":
-            pairs = [(r, g) for i in self.obj_ids for r, g in self.items[i]]
-        else:
-            pairs = [(r, g) for r, gts in self.foregrounds(self.obj_ids) for g in gts]
-        keys = [(r.scene_id, r.im_id, g.index, g.obj_id) for r, g in pairs]
-        return {"instances": len(keys), "crc32": zlib.crc32(repr(keys).encode())}
-
-    def first_camera(self) -> tuple[np.ndarray, tuple[int, int]]:
-        """``K (3, 3)`` and image size ``(W, H)`` of the first candidate's image."""
-        rec, _ = self.items[self.obj_ids[0]][0]
-        return rec.K, read_image(rec.scene_dir / "rgb" / rec.rgb_name).shape[1::-1]
-
-    def cutout(self, rec: ImageRecord, gts: Sequence[GtRecord]) -> _Cutout:
-        """Cut instances ``gts`` of image ``rec`` out together (by ``mask_visib`` or a render, see
-        the module docstring), in the box of their masks' union."""
-        image = read_image(rec.scene_dir / "rgb" / rec.rgb_name)
-        h, w = image.shape[:2]
-        paths = [rec.scene_dir / "mask_visib" / f"{rec.im_id:06d}_{gt.index:06d}.png" for gt in gts]
-        if self.masks == "visib" or (self.masks == "auto" and all(path.is_file() for path in paths)):
-            masks, visib = np.stack([read_mask(path, (h, w)) for path in paths]), [gt.visib_fract for gt in gts]
-        else:
-            masks, visib = self._rendered_masks(rec, gts, w, h)
-        union = masks.any(axis=0)
-        cols, rows = np.flatnonzero(union.any(axis=0)), np.flatnonzero(union.any(axis=1))
-        if len(cols) == 0:
-            which = ", ".join(f"{gt.index} (obj_id {gt.obj_id})" for gt in gts)
-            raise ValueError(f"{rec.scene_dir}: image {rec.im_id}: the masks of instances {which} are empty")
-        x0, y0 = max(int(cols[0]) - 1, 0), max(int(rows[0]) - 1, 0)  # 1 px margin for interpolation
-        x1, y1 = min(int(cols[-1]) + 2, w), min(int(rows[-1]) + 2, h)
-        fracts = tuple(float(min(v, 1.0)) for v in visib)
-        return _Cutout(x0, y0, image[y0:y1, x0:x1], masks[:, y0:y1, x0:x1], fracts)
-
-    def _rendered_masks(
-        self, rec: ImageRecord, gts: Sequence[GtRecord], width: int, height: int
-    ) -> tuple[np.ndarray, list[float]]:
-        """The visible masks ``(n, H, W)`` bool and fractions of ``gts`` in a render of every annotated
-        instance of ``rec`` (those with a model: they occlude each other as in the image)."""
-        drawn = [g for g in rec.gts if g.obj_id in self.models]
-        items = [(self.models[g.obj_id], g.R, g.t) for g in drawn]
-        key = (width, height)
-        renderer = self._renderers.get(key) or self._renderers.setdefault(key, Renderer(width, height))
-        labels = renderer.render(items, rec.K).labels
-        silhouettes = renderer.silhouettes(items, rec.K, labels)
-        at = {g.index: k for k, g in enumerate(drawn)}
-        masks = np.stack([labels == at[gt.index] for gt in gts])
-        return masks, [np.count_nonzero(m) / max(silhouettes[at[gt.index]].area, 1) for m, gt in zip(masks, gts)]
-
-    def close(self) -> None:
-        for renderer in self._renderers.values():
-            renderer.close()
-
-
-@dataclass(frozen=True)
 class Paste:
     """One pasted instance: where it came from, how it was placed, its pose.
 
@@ -530,7 +271,7 @@ class _Layer:
         return (slice(ya - self.y0, yb - self.y0), slice(xa - self.x0, xb - self.x0)), (slice(ya, yb), slice(xa, xb))
 
 
-def _warp(cut: _Cutout, H: np.ndarray) -> _Layer:
+def _warp(cut: Cutout, H: np.ndarray) -> _Layer:
     """Warp a patch by ``H`` (source -> output pixels, bilinear) into the output box it covers.
 
     The alpha is the warped union of the masks; a pixel where it is at least 0.5 goes to the
@@ -587,7 +328,7 @@ class PasteMaker:
         mx, my = _PLACEMENT_MARGIN * s.width, _PLACEMENT_MARGIN * s.height
         return float(rng.uniform(mx, s.width - 1 - mx)), float(rng.uniform(my, s.height - 1 - my))
 
-    def _plan_objects(self, rng: np.random.Generator) -> list[tuple[list[Paste], _Cutout]]:
+    def _plan_objects(self, rng: np.random.Generator) -> list[tuple[list[Paste], Cutout]]:
         """Draw the image's objects, their sources and placements: one paste each, far to near."""
         s, K = self.settings, self.settings.camera
         count = int(rng.integers(s.min_objects, s.max_objects + 1))
@@ -607,7 +348,7 @@ class PasteMaker:
             out.append(([Paste(source, gt.obj_id, scale, angle, centre, H, R, t, cut.visib_fracts[0])], cut))
         return sorted(out, key=lambda item: -item[0][0].t[2])  # far to near: later pastes occlude earlier ones
 
-    def _plan_foreground(self, rng: np.random.Generator) -> list[tuple[list[Paste], _Cutout]]:
+    def _plan_foreground(self, rng: np.random.Generator) -> list[tuple[list[Paste], Cutout]]:
         """Draw the image's source image and its camera turn: one paste of all its instances."""
         s = self.settings
         rec, gts = self.foregrounds[int(rng.integers(len(self.foregrounds)))]

@@ -1,5 +1,6 @@
-"""Cut-and-paste training images (``synth.paste``): the pose model, re-rendered masks and keypoints,
-occlusion, determinism, resuming and the source's masks, for pasted objects and whole foregrounds.
+"""Cut-and-paste training images (``synth.paste``, ``paste_source``, ``paste_transforms``): the pose model,
+re-rendered masks and keypoints, occlusion, determinism, resuming and the source's masks, for pasted objects and
+whole foregrounds.
 
 The sources are small splits the tests render themselves: one embedded object per image, as the
 central object of a LINEMOD image, and 3 or 4 occluding ones, as a synthetic YCB-Video image.
@@ -22,7 +23,9 @@ from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.geometry import intrinsics_matrix, project_points, random_rotation
 from e2e_segpose.synth import paste as paste_module
 from e2e_segpose.synth.generate import SynthSettings, generate_split
-from e2e_segpose.synth.paste import PasteMaker, PasteSettings, PasteSource, paste_split, paste_transform
+from e2e_segpose.synth.paste import PasteMaker, PasteSettings, paste_split
+from e2e_segpose.synth.paste_source import PasteSource
+from e2e_segpose.synth.paste_transforms import paste_transform
 from e2e_segpose.synth.render import Renderer
 from e2e_segpose.synth.split_writer import SynthResult
 
