@@ -35,6 +35,7 @@ def paths(tmp_path, monkeypatch):
     import e2e_segpose.reports.comparison
     import e2e_segpose.reports.demo_report
     import e2e_segpose.synth.generate
+    import e2e_segpose.synth.paste
     import e2e_segpose.train.baseline
     import e2e_segpose.train.finetune
 
@@ -48,6 +49,7 @@ def paths(tmp_path, monkeypatch):
     ):
         monkeypatch.setattr(module, "BopDataset", _refuse)
     monkeypatch.setattr(e2e_segpose.synth.generate, "generate_split", _refuse)
+    monkeypatch.setattr(e2e_segpose.synth.paste, "paste_split", _refuse)
     monkeypatch.setattr(e2e_segpose.train.baseline, "train_baseline", _refuse)
     monkeypatch.setattr(e2e_segpose.train.finetune, "finetune", _refuse)
     (tmp_path / "data").mkdir()
@@ -70,6 +72,7 @@ def paths(tmp_path, monkeypatch):
 
 BASE = {
     "synth": ["--out", "OUT", "--n", "1"],
+    "paste": ["--source", "DATA", "--out", "OUT", "--n", "1"],
     "train": ["demo", "--data", "DATA", "--out", "OUT"],
     "finetune": ["CKPT", "e2e_demo", "--data", "DATA", "--out", "OUT"],
     "eval": ["CKPT", "--data", "DATA", "--out", "OUT"],
@@ -110,9 +113,23 @@ SWEEP = {
         "--occlusion": ["", "x"],
         "--rotations": ["", "x"],
         "--image-format": ["", "bmp"],
-        "--paste-unit": ["", "x"],
+    },
+    "paste": {
+        "--source": IN_DIR,
+        "--out": OUT_DIR,
+        "--n": POSITIVE,
+        "--seed": NON_NEGATIVE,
+        "--obj-ids": ["", "0", "1,x", "-1"],
+        "--unit": ["", "x"],
         "--scale": ["", "1", "0,1", "2,1", "nan,1", "1,inf", "a,b"],
         "--max-angle": ["", "-1", "181", "nan", "x"],
+        "--backgrounds": IN_DIR,
+        "--width": POSITIVE,
+        "--height": POSITIVE,
+        "--camera": CAMERA,
+        "--min-objects": POSITIVE + ["9"],
+        "--max-objects": POSITIVE + ["2"],
+        "--image-format": ["", "bmp"],
     },
     "train": {
         0: RECIPE,

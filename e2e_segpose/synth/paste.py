@@ -1,4 +1,4 @@
-"""Cut-and-paste training images, written as BOP splits (``segpose synth --paste-from ROOT/SPLIT``).
+"""Cut-and-paste training images, written as BOP splits (``segpose paste --source ROOT/SPLIT``).
 
 The paper's training data (Sec. 4.1): the annotated object of real LINEMOD images (BOP ``lm``,
 whose real images are its ``test`` split, one annotated object each) is cut out by its mask and

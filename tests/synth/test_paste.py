@@ -271,10 +271,10 @@ def test_bad_input_is_named(source, tmp_path):
         _paste(source, tmp_path / "c", n=1, scale=(1.2, 0.8))
 
 
-def test_synth_paste_from_writes_the_same_split_as_the_library(pasted, source, tmp_path, capsys, monkeypatch):
+def test_segpose_paste_writes_the_same_split_as_the_library(pasted, source, tmp_path, capsys, monkeypatch):
     out, _ = pasted
     cli_out = tmp_path / "cli"
-    argv = ["synth", "--paste-from", str(source / "train"), "--out", str(cli_out), "--n", str(N), "--seed", "0"]
+    argv = ["paste", "--source", str(source / "train"), "--out", str(cli_out), "--n", str(N), "--seed", "0"]
     argv += [
         "--width",
         str(W),
@@ -294,8 +294,12 @@ def test_synth_paste_from_writes_the_same_split_as_the_library(pasted, source, t
     )
     assert main(argv) == 0, capsys.readouterr().err
     assert _files(cli_out) == _files(out)
-    assert main([*argv, "--heldout"]) == 2
-    assert "--paste-from does not take --heldout" in capsys.readouterr().err
+    for rendering_only in (["--heldout"], ["--workers", "2"], ["--models", str(source / "models")]):
+        assert main([*argv, *rendering_only]) == 2
+        assert f"error: unrecognized arguments: {rendering_only[0]}" in capsys.readouterr().err
+    # pasting is its own command now: synth renders only
+    assert main(["synth", *argv[1:]]) == 2
+    assert "unrecognized arguments: --source" in capsys.readouterr().err
 
 
 def _in_frame(Hm: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -401,9 +405,9 @@ def test_foregrounds_refuse_a_scale_and_a_resume_in_another_unit(scenes, tmp_pat
         _paste(scenes, tmp_path / "c", **{**FOREGROUNDS, "n": 1})
 
 
-def test_synth_paste_unit_foreground_writes_the_same_split_as_the_library(foregrounds, scenes, tmp_path, capsys):
+def test_segpose_paste_unit_foreground_writes_the_same_split_as_the_library(foregrounds, scenes, tmp_path, capsys):
     out, _ = foregrounds
-    argv = ["synth", "--paste-from", str(scenes / "train"), "--n", str(FOREGROUNDS["n"]), "--paste-unit", "foreground"]
+    argv = ["paste", "--source", str(scenes / "train"), "--n", str(FOREGROUNDS["n"]), "--unit", "foreground"]
     argv += ["--width", str(W), "--height", str(H), "--image-format", "png", "--quiet"]
     assert main([*argv, "--out", str(tmp_path / "cli")]) == 0, capsys.readouterr().err
     assert _files(tmp_path / "cli") == _files(out)
@@ -412,5 +416,6 @@ def test_synth_paste_unit_foreground_writes_the_same_split_as_the_library(foregr
     assert (config["unit"], config["max_angle"], config["pan"]) == ("foreground", 0.0, False)
     assert main([*argv, "--out", str(tmp_path / "scaled"), "--scale", "0.8,1.25"]) == 2
     assert "scale must be (1, 1) when pasting whole foregrounds" in capsys.readouterr().err
-    assert main(["synth", "--out", str(tmp_path / "rendered"), "--n", "1", "--paste-unit", "foreground"]) == 2
-    assert "--paste-unit needs --paste-from" in capsys.readouterr().err
+    for paste_only in (["--unit", "foreground"], ["--no-pan"], ["--scale", "1,1"], ["--max-angle", "0"]):
+        assert main(["synth", "--out", str(tmp_path / "rendered"), "--n", "1", *paste_only]) == 2
+        assert f"error: unrecognized arguments: {paste_only[0]}" in capsys.readouterr().err
