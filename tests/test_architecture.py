@@ -138,6 +138,29 @@ def test_only_the_commands_import_the_synthetic_data_generator():
             assert _part(imp.source) in SYNTH_IMPORTERS, f"{imp.source} imports {imp.target}"
 
 
+SYNTH_MODULES = [
+    "atlas",
+    "render",
+    "embedded",
+    "backgrounds",
+    "scene_sampling",
+    "split_writer",
+    "generate",
+    "paste_source",
+    "paste_transforms",
+    "paste",
+]
+"""The generator's modules in the order of ``e2e_segpose/synth/__init__.py``: each imports only those before it."""
+
+
+def test_the_generator_modules_import_only_those_listed_before_them():
+    assert sorted(SYNTH_MODULES) == sorted(m.split(".")[2] for m in SOURCES if m.startswith("e2e_segpose.synth."))
+    for imp in IMPORTS:
+        if imp.source.startswith("e2e_segpose.synth.") and imp.target.startswith("e2e_segpose.synth."):
+            source, target = imp.source.split(".")[2], imp.target.split(".")[2]
+            assert SYNTH_MODULES.index(target) < SYNTH_MODULES.index(source), f"{imp.source} imports {imp.target}"
+
+
 def test_the_front_door_imports_nothing_of_the_package_on_import():
     assert not [imp for imp in IMPORTS if imp.source == "e2e_segpose" and imp.at_import]
 

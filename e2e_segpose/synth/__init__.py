@@ -16,6 +16,11 @@ Scenes
     ``scene_sampling``  one image's objects, poses (uniform or upright), occlusion profile, lighting
 
 Splits
-    ``generate``        ``segpose synth``: settings, image jobs and workers, resume, the split writer
-    ``paste``           cut-and-paste training images from a BOP split (the paper's LM-O / YCB-V data)
+    ``split_writer``    what rendered and pasted splits share: numbering and seeds, the settings record,
+                        per-scene manifests, resume (``write_split``)
+    ``generate``        ``segpose synth``: ``SynthSettings``, image jobs and workers, ``generate_split``
+    ``paste_source``    a BOP split's candidate instances, cut out by their masks or rendered ones
+    ``paste_transforms`` the pose of a pasted object or foreground and the warp of its patch
+    ``paste``           ``segpose paste``: ``PasteSettings``, composition, ``paste_split`` (the paper's
+                        LM-O / YCB-V training data)
 """
