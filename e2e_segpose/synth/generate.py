@@ -37,7 +37,6 @@ import numpy as np
 
 from e2e_segpose.data.bop_models import read_models
 from e2e_segpose.data.bop_scene import gt_info_entry
-from e2e_segpose.data.checks import check_intrinsics
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.data.workers import quiet_worker, starting_workers
 from e2e_segpose.geometry import intrinsics_matrix
@@ -50,9 +49,8 @@ from e2e_segpose.synth.split_writer import (
     SplitNumbering,
     SynthResult,
     WrittenImage,
-    check_no_images_beyond,
-    check_or_write_config,
     objects_signature,
+    open_split,
     prepare_models,
     write_image,
     write_split,
@@ -117,13 +115,7 @@ class SynthSettings(SplitNumbering):
 
     def __post_init__(self) -> None:
         self.check_split_fields()
-        self.store_as(width=int, height=int, min_objects=int, max_objects=int, allow_repeats=bool)
-        if self.width < 8 or self.height < 8:
-            raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
-        K = default_intrinsics(self.width, self.height) if self.K is None else np.reshape(self.K, (3, 3))
-        object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(K, "K").reshape(9)))
-        if not 1 <= self.min_objects <= self.max_objects:
-            raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
+        self.store_camera(default_intrinsics(self.width, self.height) if self.K is None else self.K)
         if self.occlusion not in OCCLUSION_PROFILES:
             raise ValueError(f"occlusion must be one of {sorted(OCCLUSION_PROFILES)}, got {self.occlusion!r}")
         if self.rotations not in ROTATION_SAMPLERS:
@@ -341,10 +333,8 @@ def generate_split(
     background_source(settings.backgrounds)  # fail now, in this process, on a bad folder
     out_root = Path(out_root)
     split_dir = out_root / settings.split
-    check_or_write_config(
-        split_dir, {**asdict(settings), "K": list(settings.K), "objects": objects_signature(objects)}
-    )
-    check_no_images_beyond(split_dir, settings, n)
+    record = {**asdict(settings), "K": list(settings.K), "objects": objects_signature(objects)}
+    open_split(split_dir, settings, n, record)
     prepare_models(out_root / "models", objects, models_path)
 
     def records(todo: list[int]) -> Generator[WrittenImage, None, None]:

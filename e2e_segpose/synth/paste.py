@@ -59,7 +59,6 @@ import numpy as np
 
 from e2e_segpose.data.bop_files import atomic_write_bytes, read_json, write_json_atomic
 from e2e_segpose.data.bop_scene import gt_info_entry
-from e2e_segpose.data.checks import check_intrinsics
 from e2e_segpose.data.sample import Instance, Sample
 from e2e_segpose.objects import ObjectModel
 from e2e_segpose.synth.backgrounds import BackgroundSource, background_source
@@ -70,9 +69,8 @@ from e2e_segpose.synth.split_writer import (
     SplitNumbering,
     SynthResult,
     WrittenImage,
-    check_no_images_beyond,
-    check_or_write_config,
     objects_signature,
+    open_split,
     prepare_models,
     write_image,
     write_split,
@@ -95,6 +93,11 @@ _DEFAULT_SCALE = {"object": (0.8, 1.25), "foreground": (1.0, 1.0)}
 
 _PLACEMENT_MARGIN = 0.05
 """New object positions are uniform in the image less this fraction of its size on each side."""
+
+
+def _sorted_ids(obj_ids: Sequence[int]) -> tuple[int, ...]:
+    """Object ids as settings store them: sorted, each once."""
+    return tuple(sorted({int(i) for i in obj_ids}))
 
 
 @dataclass(frozen=True)
@@ -157,26 +160,11 @@ class PasteSettings(SplitNumbering):
 
     def __post_init__(self) -> None:
         self.check_split_fields()
-        self.store_as(
-            source=str,
-            obj_ids=lambda ids: tuple(sorted({int(i) for i in ids})),
-            width=int,
-            height=int,
-            min_objects=int,
-            max_objects=int,
-            allow_repeats=bool,
-            max_angle=float,
-            pan=bool,
-            min_visib_fract=float,
-        )
+        self.store_as(source=str, obj_ids=_sorted_ids, max_angle=float, pan=bool, min_visib_fract=float)
         if self.obj_ids is not None and not self.obj_ids:
             raise ValueError("obj_ids must not be empty")
-        if any(side is not None and side < 8 for side in (self.width, self.height)):
-            raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
         if self.K is not None:
-            object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(np.reshape(self.K, (3, 3))).flat))
-        if not 1 <= self.min_objects <= self.max_objects:
-            raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
+            self.store_camera(self.K)
         if self.unit not in PASTE_UNITS:
             raise ValueError(f"unit must be one of {PASTE_UNITS}, got {self.unit!r}")
         lo, hi = (float(v) for v in (_DEFAULT_SCALE[self.unit] if self.scale is None else self.scale))
@@ -476,8 +464,7 @@ def paste_split(
         "objects": objects_signature(objects),
         "source_instances": source.signature(settings.unit),
     }
-    check_or_write_config(split_dir, record)
-    check_no_images_beyond(split_dir, settings, n)
+    open_split(split_dir, settings, n, record)
     _write_models(source, out_root / "models", objects)
 
     def records(todo: list[int]) -> Generator[WrittenImage, None, None]:

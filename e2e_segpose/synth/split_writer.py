@@ -1,14 +1,15 @@
 """The split writer that ``segpose synth`` and ``segpose paste`` share (:mod:`.generate`, :mod:`.paste`).
 
-A generated split (rendered or pasted) is written the same way: its settings (a frozen dataclass
-mixing in :class:`SplitNumbering`) are recorded in ``synth_config.json`` and checked on a re-run
-(:func:`check_or_write_config`); image ``g`` is drawn from ``SeedSequence([seed, crc32(split), g])``
-alone and numbered ``scene = g // images_per_scene``, ``im_id = g % images_per_scene``; a split is
-never truncated (:func:`check_no_images_beyond`); each image's files go through ``data``'s BOP
-writers (:func:`write_image`); per scene, the annotations and ``synth_manifest.json`` (the CRC-32 of
-every file of every complete image) are rewritten every ``flush_every`` images
-(:class:`SceneBook`, :class:`SplitBooks`); :func:`write_split` runs a maker's images into the split,
-skipping those already complete.
+A generated split (rendered or pasted) is written the same way. Before any image,
+:func:`open_split` records its settings (a frozen dataclass mixing in :class:`SplitNumbering`) in
+``synth_config.json``, or checks them on a re-run (:func:`check_or_write_config`), and refuses to
+truncate the split (:func:`check_no_images_beyond`). Image ``g`` is drawn from
+``SeedSequence([seed, crc32(split), g])`` alone and numbered ``scene = g // images_per_scene``,
+``im_id = g % images_per_scene``; its files go through ``data``'s BOP writers
+(:func:`write_image`); per scene, the annotations and ``synth_manifest.json`` (the CRC-32 of every
+file of every complete image) are rewritten every ``flush_every`` images (:class:`SceneBook`,
+:class:`SplitBooks`); :func:`write_split` runs a maker's images into the split, skipping those
+already complete.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from tqdm import tqdm
 from e2e_segpose.data.bop_files import read_json, remove_temp_files, write_json_atomic
 from e2e_segpose.data.bop_models import copy_models, write_models
 from e2e_segpose.data.bop_scene import SceneWriter, gt_entry, scene_dirs, write_image_files
+from e2e_segpose.data.checks import check_intrinsics
 from e2e_segpose.data.sample import Sample
 from e2e_segpose.objects import ObjectModel
 
@@ -40,6 +42,7 @@ __all__ = [
     "check_or_write_config",
     "prepare_models",
     "check_no_images_beyond",
+    "open_split",
     "write_image",
     "SceneBook",
     "SplitBooks",
@@ -54,14 +57,19 @@ class SplitNumbering:
     """What the settings of a generated split share (``generate.SynthSettings``, ``paste.PasteSettings``):
     the camera, per-image seeds and the numbering of images into scenes.
 
-    Reads the ``split``, ``seed``, ``K`` (row-major), ``backgrounds``, ``image_format`` and
-    ``images_per_scene`` fields of the frozen dataclass it is mixed into; the helpers of this
-    module take either settings as a ``SplitNumbering``.
+    Reads the fields below of the frozen dataclass it is mixed into (``K`` row-major; ``width``,
+    ``height`` and ``K`` may be left ``None`` for the source of a pasted split to fill in); the
+    helpers of this module take either settings as a ``SplitNumbering``.
     """
 
     split: str
     seed: int
+    width: int | None
+    height: int | None
     K: tuple[float, ...] | None
+    min_objects: int
+    max_objects: int
+    allow_repeats: bool
     backgrounds: str | None
     image_format: str
     images_per_scene: int
@@ -74,10 +82,31 @@ class SplitNumbering:
                 object.__setattr__(self, name, kind(value))
 
     def check_split_fields(self) -> None:
-        """Store ``seed`` and ``images_per_scene`` as ints and ``backgrounds`` as an absolute path, then
-        :meth:`check_numbering`."""
-        self.store_as(seed=int, images_per_scene=int, backgrounds=lambda folder: str(Path(folder).resolve()))
+        """Store the fields above as JSON writes them (``backgrounds`` as an absolute path), then check
+        them: :meth:`check_numbering`, an image size of at least 8 x 8, ``1 <= min_objects <= max_objects``.
+
+        ``K`` is the settings' to store (:meth:`store_camera`): its default depends on them.
+        """
+        self.store_as(
+            seed=int,
+            width=int,
+            height=int,
+            min_objects=int,
+            max_objects=int,
+            allow_repeats=bool,
+            backgrounds=lambda folder: str(Path(folder).resolve()),
+            images_per_scene=int,
+        )
         self.check_numbering()
+        if any(side is not None and side < 8 for side in (self.width, self.height)):
+            raise ValueError(f"width and height must be at least 8, got {self.width} x {self.height}")
+        if not 1 <= self.min_objects <= self.max_objects:
+            raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects} and {self.max_objects}")
+
+    def store_camera(self, K: Any) -> None:
+        """Store ``K`` (any 9 numbers, e.g. a ``(3, 3)`` array) as the row-major tuple recorded, or raise
+        ``ValueError`` naming ``K``."""
+        object.__setattr__(self, "K", tuple(float(v) for v in check_intrinsics(np.reshape(K, (3, 3)), "K").flat))
 
     def check_numbering(self) -> None:
         """Raise ``ValueError`` for a negative seed, a split that is not a plain folder name, an unknown
@@ -206,6 +235,14 @@ def check_no_images_beyond(split_dir: Path, settings: SplitNumbering, n: int) ->
             f"{split_dir} already holds images up to index {beyond[-1]}, more than the {n} asked for (--n); "
             f"re-run with --n {beyond[-1] + 1} or more to complete it, or use another --out or --split"
         )
+
+
+def open_split(split_dir: Path, settings: SplitNumbering, n: int, record: dict[str, Any]) -> None:
+    """Before any image of a split is made: record its settings (``record``, what ``synth_config.json``
+    holds) or check them (:func:`check_or_write_config`), then refuse to truncate it
+    (:func:`check_no_images_beyond`)."""
+    check_or_write_config(split_dir, record)
+    check_no_images_beyond(split_dir, settings, n)
 
 
 def write_image(

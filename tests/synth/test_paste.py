@@ -53,13 +53,18 @@ def _homography(Hm: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return xyw[:, :2] / xyw[:, 2:]
 
 
+def _rendered(root: Path, n: int, seed: int, objects: tuple[int, int]) -> Path:
+    """``root/train``: ``n`` rendered 160x120 PNG images of ``objects`` (fewest, most) embedded objects each."""
+    lo, hi = objects
+    settings = SynthSettings(seed=seed, width=W, height=H, K=K_SRC, min_objects=lo, max_objects=hi, image_format="png")
+    generate_split(root, settings, n=n, progress=False)
+    return root
+
+
 @pytest.fixture(scope="module")
 def source(tmp_path_factory) -> Path:
     """``root/train``: 16 rendered 160x120 images of one embedded object each."""
-    root = tmp_path_factory.mktemp("paste_source")
-    settings = SynthSettings(seed=5, width=W, height=H, K=K_SRC, min_objects=1, max_objects=1, image_format="png")
-    generate_split(root, settings, n=16, progress=False)
-    return root
+    return _rendered(tmp_path_factory.mktemp("paste_source"), n=16, seed=5, objects=(1, 1))
 
 
 def _maker(out: Path, source: Path, min_visib_fract: float) -> PasteMaker:
@@ -82,10 +87,7 @@ def pasted(source, tmp_path_factory) -> tuple[Path, PasteMaker]:
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory) -> Path:
     """``root/train``: 6 rendered 160x120 images of 3 or 4 occluding embedded objects each."""
-    root = tmp_path_factory.mktemp("paste_scenes")
-    settings = SynthSettings(seed=7, width=W, height=H, K=K_SRC, min_objects=3, max_objects=4, image_format="png")
-    generate_split(root, settings, n=6, progress=False)
-    return root
+    return _rendered(tmp_path_factory.mktemp("paste_scenes"), n=6, seed=7, objects=(3, 4))
 
 
 @pytest.fixture(scope="module")
