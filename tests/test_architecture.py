@@ -16,7 +16,7 @@ LEVELS = [
     {"objects", "bop_results"},
     {"model"},
     {"data", "losses", "metrics", "fusion"},
-    {"wpnp", "diagnostics", "visualize", "trained", "authors_data", "self_check"},
+    {"synth", "wpnp", "diagnostics", "visualize", "trained", "authors_data", "self_check"},
     {"estimate"},
     {"evaluate", "predict"},
     {"authors_eval"},
@@ -125,6 +125,40 @@ def test_no_module_imports_one_above_it():
             assert imp.source == "e2e_segpose.cli", f"{imp.source} imports from the package's front door"
             continue
         assert source == target or level[target] < level[source], f"{imp.source} imports {imp.target}: not below it"
+
+
+SYNTH_IMPORTERS = {"synth", "commands"}
+"""The parts of the package that may import the synthetic-data generator (tests and tools may too)."""
+
+
+def test_only_the_commands_import_the_synthetic_data_generator():
+    """``synth`` sits beside ``data``, above it: the subcommands run it; the library (training too) never needs it."""
+    for imp in IMPORTS:
+        if _part(imp.target) == "synth":
+            assert _part(imp.source) in SYNTH_IMPORTERS, f"{imp.source} imports {imp.target}"
+
+
+SYNTH_MODULES = [
+    "atlas",
+    "render",
+    "embedded",
+    "backgrounds",
+    "scene_sampling",
+    "split_writer",
+    "generate",
+    "paste_source",
+    "paste_transforms",
+    "paste",
+]
+"""The generator's modules in the order of ``e2e_segpose/synth/__init__.py``: each imports only those before it."""
+
+
+def test_the_generator_modules_import_only_those_listed_before_them():
+    assert sorted(SYNTH_MODULES) == sorted(m.split(".")[2] for m in SOURCES if m.startswith("e2e_segpose.synth."))
+    for imp in IMPORTS:
+        if imp.source.startswith("e2e_segpose.synth.") and imp.target.startswith("e2e_segpose.synth."):
+            source, target = imp.source.split(".")[2], imp.target.split(".")[2]
+            assert SYNTH_MODULES.index(target) < SYNTH_MODULES.index(source), f"{imp.source} imports {imp.target}"
 
 
 def test_the_front_door_imports_nothing_of_the_package_on_import():
