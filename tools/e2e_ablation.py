@@ -21,7 +21,6 @@ A developer tool: it is not installed with the package.
 from __future__ import annotations
 
 import argparse
-import csv
 import shlex
 import sys
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.checks import SizeCheckedSamples
 from e2e_segpose.evaluate import StrategyResults
+from e2e_segpose.files import atomic_write_csv
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
 from e2e_segpose.model import load_checkpoint
@@ -107,10 +107,7 @@ def main() -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "e2e_ablation.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    atomic_write_csv(out / "e2e_ablation.csv", rows)
     command = "python tools/e2e_ablation.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     block = (
         "## Ablation\n\n"

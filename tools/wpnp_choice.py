@@ -19,7 +19,6 @@ the package.
 from __future__ import annotations
 
 import argparse
-import csv
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import torch
 
 from e2e_segpose.data.bop_dataset import BopDataset
 from e2e_segpose.data.checks import SizeCheckedSamples
+from e2e_segpose.files import atomic_write_csv
 from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_comparison, results_table
 from e2e_segpose.reports.checkpoint_eval import evaluate_trained
@@ -89,10 +89,7 @@ def main() -> None:
         )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "wpnp_choice.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    atomic_write_csv(out / "wpnp_choice.csv", rows)
     table = markdown_table(list(rows[0]), [list(row.values()) for row in rows])
     (out / "wpnp_choice.md").write_text(
         f"`{args.checkpoint}` on `{args.data}` split `{args.split}` ({evaluations[0].images} images), "
