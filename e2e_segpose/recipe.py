@@ -25,7 +25,7 @@ and every value is checked against its field's type annotation (:func:`check_fie
 ``lr = "fast"`` is refused on reading, naming ``[optim] lr``.
 A checkpoint stores its recipe as :meth:`Recipe.to_dict` and reads it back with
 :meth:`Recipe.from_dict`, so a key added after the checkpoint was written takes its default.
-The shipped recipe files (``train/recipes/``) are read by ``e2e_segpose.train.recipe``.
+The shipped recipe files (``train/recipes/``) are read by ``e2e_segpose.train.recipe_files``.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.recipe import OptimConfig
 from e2e_segpose.train.baseline import make_optimizer, paper_loss, prepare_model, training_forward
-from e2e_segpose.train.recipe import load_recipe
+from e2e_segpose.train.recipe_files import load_recipe
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the painted outputs: test support
 from painted_outputs import painted_scene  # noqa: E402

@@ -51,7 +51,7 @@ from e2e_segpose.train.baseline import (
     training_forward,
 )
 from e2e_segpose.train.dataset import TrainingSet
-from e2e_segpose.train.recipe import load_recipe
+from e2e_segpose.train.recipe_files import load_recipe
 
 STRATEGIES = ("NF", "HC", "B-10", "oracle")
 

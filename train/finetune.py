@@ -69,7 +69,7 @@ from e2e_segpose.train.baseline import (
 from e2e_segpose.train.dataset import TrainingBatch, TrainingSet, training_split
 from e2e_segpose.train.distributed import refuse_launch
 from e2e_segpose.train.loop import fit
-from e2e_segpose.train.recipe import load_recipe, recipe_path
+from e2e_segpose.train.recipe_files import load_recipe, recipe_path
 from e2e_segpose.trained import match_objects
 from e2e_segpose.wpnp import candidate_problem, pnp_concentration
 

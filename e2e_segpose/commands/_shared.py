@@ -215,8 +215,8 @@ def bop_csv(text: str) -> str:
 
 
 def recipe_name(text: str) -> str:
-    """A shipped recipe name or an existing recipe file (``train.recipe.recipe_path``), read when the command runs."""
-    from e2e_segpose.train.recipe import recipe_path
+    """A shipped recipe name or an existing recipe file (``train.recipe_files.recipe_path``), read when run."""
+    from e2e_segpose.train.recipe_files import recipe_path
 
     if not text.strip():
         raise argparse.ArgumentTypeError("expected a recipe name or file, got an empty string")

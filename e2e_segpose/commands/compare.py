@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.reports.comparison import ComparisonSource, compare_checkpoints, write_comparison
     from e2e_segpose.train.finetune import finetune, load_e2e_recipe
     from e2e_segpose.train.loop import CHECKPOINT_NAME
-    from e2e_segpose.train.recipe import recipe_path
+    from e2e_segpose.train.recipe_files import recipe_path
 
     out = Path(args.out)
     recipe, config = load_e2e_recipe(args.recipe)

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.synth.generate import SynthSettings, generate_split
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.loop import CHECKPOINT_NAME, install_pretrained
-    from e2e_segpose.train.recipe import load_recipe
+    from e2e_segpose.train.recipe_files import load_recipe
 
     out = Path(args.out)
     recipe = with_overrides(load_recipe(args.recipe), epochs=args.epochs)

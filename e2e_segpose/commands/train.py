@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from e2e_segpose.train.baseline import train_baseline
     from e2e_segpose.train.distributed import is_main
     from e2e_segpose.train.loop import run_folder
-    from e2e_segpose.train.recipe import load_recipe
+    from e2e_segpose.train.recipe_files import load_recipe
 
     recipe = with_overrides(load_recipe(args.recipe), epochs=args.epochs, seed=args.seed)
     with run_folder(args.out, resume=args.resume, force=args.force):

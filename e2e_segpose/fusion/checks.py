@@ -1,6 +1,6 @@
 """Argument checks of the fusion's entry points; each ``ValueError`` names the argument.
 
-Arrays are checked once where they enter (:func:`e2e_segpose.estimate.score`, or a stage
+Arrays are checked once where they enter (:func:`e2e_segpose.estimate.estimate_all`, or a stage
 called on its own) and leave as torch tensors: the fusion computes in torch, and NumPy appears
 only at the OpenCV boundary (:func:`as_numpy`, used by :mod:`e2e_segpose.fusion.ransac`).
 """

@@ -37,7 +37,7 @@ PROBE = textwrap.dedent(
     from e2e_segpose.losses import SegPoseLoss
     from e2e_segpose.model import SegPoseNet
     from e2e_segpose.train.baseline import make_optimizer, prepare_model, training_forward
-    from e2e_segpose.train.recipe import load_recipe
+    from e2e_segpose.train.recipe_files import load_recipe
 
     def median_ms(run, rounds):
         run()

@@ -9,7 +9,7 @@ from e2e_segpose.losses import SegPoseLoss
 from e2e_segpose.model import SegPoseNet
 from e2e_segpose.train.dataset import TrainingSet, collate
 from e2e_segpose.train.finetune import E2EConfig, PoseTerm, load_e2e_recipe
-from e2e_segpose.train.recipe import RECIPES_DIR, load_recipe
+from e2e_segpose.train.recipe_files import RECIPES_DIR, load_recipe
 
 
 @pytest.fixture

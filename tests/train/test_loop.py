@@ -174,7 +174,7 @@ def test_the_shipped_demo_checkpoint_installs_under_the_shipped_demo_recipe(tmp_
     import re
     from pathlib import Path
 
-    from e2e_segpose.train.recipe import load_recipe
+    from e2e_segpose.train.recipe_files import load_recipe
 
     root = Path(__file__).resolve().parents[2]
     target = (root / "Makefile").read_text().split("\ndemo-network:")[1].split("\n\n")[0]

@@ -4,7 +4,7 @@ import pytest
 
 from e2e_segpose.recipe import OptimConfig, Recipe
 from e2e_segpose.train.baseline import step_decay
-from e2e_segpose.train.recipe import load_recipe
+from e2e_segpose.train.recipe_files import load_recipe
 
 
 def test_step_decay_divides_by_ten_at_50_75_90_percent():
