@@ -102,6 +102,10 @@ def test_ctrl_c_stays_blocked_while_the_first_pool_starts_the_resource_tracker()
 SYNTH = ["synth", "--n", "1000", "--width", "64", "--height", "48", "--workers", "2", "--quiet"]
 """Long enough (the images) that every delay below falls inside the run, even on a fast machine."""
 
+SEGPOSE = [sys.executable, "-c", "import sys; from e2e_segpose.cli import main; sys.exit(main())"]
+"""What the installed ``segpose`` script runs. (Under ``python -m e2e_segpose.cli`` an early Ctrl-C sometimes
+ends the interpreter by the signal itself after the same message, which a shell reports as 130 too.)"""
+
 CTRL_C_WINDOW = (0.0, 6.0)
 """Seconds after the pool starts (its first process, multiprocessing's resource tracker, appears): on a
 loaded 2-core machine the two workers start one after the other (each imports torch) for about 8 s;
@@ -126,7 +130,7 @@ def test_ctrl_c_at_random_moments_of_the_pool_start_always_ends_synth_with_one_l
     after = (lambda proc: bool(children(proc.pid))) if window == "pool start" else None
     failures = []
     for i, delay in enumerate(delays):
-        command = [sys.executable, "-m", "e2e_segpose.cli", *SYNTH, "--out", str(tmp_path / f"run{i}")]
+        command = [*SEGPOSE, *SYNTH, "--out", str(tmp_path / f"run{i}")]
         ended = ctrl_c_after(command, float(delay), cwd=REPO_ROOT, after=after)
         assert ended.signalled, f"ended before {delay:.2f} s"
         deadline = time.monotonic() + 5
