@@ -10,7 +10,7 @@ On the CPU in float32 an :class:`InferenceConv` runs as one oneDNN primitive wit
 leaky ReLU fused in, except 3x3 stride-1 convolutions of at least ``WINOGRAD_MIN_CHANNELS`` input
 channels on maps of at least ``WINOGRAD_MIN_PIXELS`` cells: those run as Winograd F(4x4, 3x3) or
 F(2x2, 3x3) (:mod:`e2e_segpose.model.winograd`), whose transformed weights the copy holds besides
-the folded ones (for darknet53 about 560 MB more than the network's 285 MB). Elsewhere (CUDA,
+the folded ones (16/9 of a filter's size for F(2x2, 3x3), 4 times for F(4x4, 3x3)). Elsewhere (CUDA,
 other dtypes) it is ``F.conv2d`` and an in-place leaky ReLU. ``tests/benchmarks/test_bench_network.py``
 measures each step against the authors' layer-by-layer forward.
 """

@@ -68,13 +68,11 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
     "darknet53": BackboneSpec(ENCODERS["darknet53"]),
     "tiny": BackboneSpec(ENCODERS["tiny"]),
     # tiny with the decoders' last conv set twice as wide (64 / 128 channels for 32 / 64): where
-    # the corners are decided; 1.18-1.26x the training step (tests/benchmarks/test_bench_train.py),
-    # 1.7 px better keypoints at 48,000 samples (docs/training.md, "Capacity where the corners are
-    # decided").
+    # the corners are decided (docs/training.md, "Capacity where the corners are decided", has its
+    # keypoints; tests/benchmarks/test_bench_train.py times its step).
     "tiny-wide": BackboneSpec(ENCODERS["tiny"], head_width=64),
-    # tiny-wide with 4 residual blocks at stride 8 in the encoder: 1.21-1.26x the training step of
-    # tiny (the same benchmark), 2.4 px better keypoints at 48,000 samples (the same section); the
-    # demo network.
+    # tiny-wide with 4 residual blocks at stride 8 in the encoder (the same section and benchmark);
+    # the demo network.
     "tiny-wide-deep8": BackboneSpec(ENCODERS["tiny-deep8"], head_width=64),
 }
 """The backbones ``SegPoseNet(backbone=...)`` accepts."""
@@ -245,7 +243,8 @@ class SegPoseNet(nn.Module):
         :mod:`e2e_segpose.model.inference`; timings against the authors' forward in
         ``tests/benchmarks/test_bench_network.py``); its activations are ``channels_last``. It cannot
         train, and ``self`` is left as it is. Call it on the device the copy will run on: on the CPU
-        it adds Winograd weights (for darknet53 about 560 MB; ``winograd=False`` leaves them out).
+        it adds the Winograd-transformed weights (16/9 to 4 times the filters they stand for;
+        ``winograd=False`` leaves them out).
         """
         return inference_copy(self, winograd=winograd)  # type: ignore[return-value]
 
