@@ -259,6 +259,11 @@ class PairedComparison:
     lost: int
     p_value: float
 
+    @property
+    def p_shown(self) -> float:
+        """``p_value`` to two significant digits, as the tables print it (a small p stays non-zero)."""
+        return float(f"{self.p_value:.2g}")
+
 
 def paired_comparison(
     first: Sequence[InstanceResult], second: Sequence[InstanceResult], criterion: str = "ADD-0.1d"

@@ -247,6 +247,7 @@ def test_paired_comparison_counts_discordant_instances_and_mcnemar_p():
     assert paired_comparison(first, first).p_value == 1.0
     many = paired_comparison(results([0.2] * 20), results([0.05] * 20))
     assert (many.gained, many.lost) == (20, 0) and many.p_value == pytest.approx(2 / 2**20)
+    assert (paired.p_shown, many.p_shown) == (0.38, 1.9e-06)  # two significant digits, never 0
     rep = paired_comparison([InstanceResult(1, 6.0, 0.0, 1.0)], [InstanceResult(1, 4.0, 0.0, 1.0)], "REP-5px")
     assert (rep.gained, rep.lost) == (1, 0)
     with pytest.raises(ValueError, match="same instances"):

@@ -60,7 +60,7 @@ def _row(label: str, strategy: str, scores: StrategyResults, reference: Strategy
         "depth est/gt": round(median_depth_ratio(scores.results) or 0.0, 3),
         "gained": paired.gained,
         "lost": paired.lost,
-        "McNemar p": round(paired.p_value, 4),
+        "McNemar p": paired.p_shown,
     }
 
 

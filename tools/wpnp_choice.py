@@ -82,7 +82,7 @@ def main() -> None:
                 "depth est/gt": round(median_depth_ratio(refined.results) or 0.0, 4),
                 "gained": paired.gained,
                 "lost": paired.lost,
-                "McNemar p": round(paired.p_value, 4),
+                "McNemar p": paired.p_shown,
                 "wpnp ms/object": round(refined.fusion_ms_per_object, 3),
                 "B-10 ms/object": round(start.fusion_ms_per_object, 3),
             }

@@ -87,7 +87,7 @@ def compare_checkpoints(
             reference = evaluation.strategies[reference_strategy(evaluation.strategies)].results
         for row in summary["strategies"]:
             paired = paired_comparison(reference, evaluation.strategies[row["strategy"]].results)
-            paired_columns = {"gained": paired.gained, "lost": paired.lost, "McNemar p": round(paired.p_value, 4)}
+            paired_columns = {"gained": paired.gained, "lost": paired.lost, "McNemar p": paired.p_shown}
             comparison.rows.append(dict(model=label, **row, **paired_columns))
         if summary["keypoints"]:
             comparison.keypoints.append(dict(model=label, **summary["keypoints"][-1]))
