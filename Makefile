@@ -56,7 +56,7 @@ compare: $(STAMP)
 		--out $(DEMO_OUT)/compare $(if $(COMPARE_CONF),--conf-threshold $(COMPARE_CONF)) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
 
 # Reproduces train/pretrained/demo_e2e.pt: the demo checkpoint fine-tuned end to end with
-# train/recipes/e2e_demo_full.toml (60,000 samples; resumable: re-run the same command).
+# train/recipes/e2e_demo_full.toml (60,000 samples, about 4 h on one core here; resumable: re-run the same command).
 COMPARE_NET_OUT ?= compare_network
 
 compare-network: $(STAMP)
