@@ -65,9 +65,9 @@ def _row(label: str, strategy: str, scores: StrategyResults, reference: Strategy
 
 
 def _training(checkpoint: str) -> str:
-    """The fine-tuning recipe's name and the epochs its history holds."""
+    """The fine-tuning recipe's name, its seed and the epochs its history holds."""
     ckpt = load_checkpoint(checkpoint)
-    return f"{ckpt.recipe.name}, {len(ckpt.history)} epochs"
+    return f"{ckpt.recipe.name}, seed {ckpt.recipe.seed}, {len(ckpt.history)} epochs"
 
 
 def main() -> None:
