@@ -98,6 +98,18 @@ def stacked_candidates(
     return kp3d.to(like.device), x2d, confidence
 
 
+def _have_head(instances: Sequence[InstanceCells]) -> bool:
+    """Whether the instances carry the weight head's outputs (all of them or none).
+
+    Raises:
+        ValueError: some instances have them and others not.
+    """
+    present = {inst.pnp_logits is not None and inst.pnp_scale_logits is not None for inst in instances}
+    if len(present) > 1:
+        raise ValueError("instances of one problem must all have the weight head's pnp_logits, or none")
+    return present == {True}
+
+
 def stacked_pnp_logits(instances: Sequence[InstanceCells], top: int = 0) -> torch.Tensor | None:
     """The weight head's log-weights of the candidates :func:`stacked_candidates` stacks: ``(I, N, C, 2)``
     (padding 0), or ``None`` when the instances come from a network without the head.
@@ -105,22 +117,16 @@ def stacked_pnp_logits(instances: Sequence[InstanceCells], top: int = 0) -> torc
     Raises:
         ValueError: some instances have the head's outputs and others not.
     """
-    present = {inst.pnp_logits is not None for inst in instances}
-    if present == {False}:
+    if not _have_head(instances):
         return None
-    if present != {True}:
-        raise ValueError("instances of one problem must all have the weight head's pnp_logits, or none")
     return _stacked([_gathered(inst.pnp_logits, _most_confident(inst, top)) for inst in instances])
 
 
 def pnp_concentration(instances: Sequence[InstanceCells]) -> torch.Tensor | None:
     """``(I,)`` the concentration of each instance's pose distribution, ``exp`` of the weight head's mean
     log-scale over its cells (differentiable), or ``None`` without the head (:func:`stacked_pnp_logits`)."""
-    present = {inst.pnp_scale_logits is not None for inst in instances}
-    if present == {False}:
+    if not _have_head(instances):
         return None
-    if present != {True}:
-        raise ValueError("instances of one problem must all have the weight head's pnp_scale_logits, or none")
     return torch.stack([inst.pnp_scale_logits.mean() for inst in instances]).exp()
 
 
