@@ -5,7 +5,8 @@
   on the same instances (each timed apart): ``NF``, ``HC``, ``B-n`` and ``oracle`` select
   correspondences (:mod:`e2e_segpose.fusion.selection`) for RANSAC-EPnP
   (:mod:`e2e_segpose.fusion.ransac`); ``wpnp`` refines the ``B-n`` RANSAC poses with the
-  weighted PnP (:mod:`e2e_segpose.wpnp`);
+  weighted PnP (:mod:`e2e_segpose.wpnp`), ``wpnp-oracle`` the same with the weights of the true
+  keypoint errors;
 - :func:`estimate_poses` is :func:`estimate_all` for one strategy and one setting: the poses alone.
 
 This is the strategy dispatch: it sits above :mod:`e2e_segpose.fusion` and
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 
 from e2e_segpose.fusion.checks import as_tensor, batch_cameras, check_obj_ids, check_output
-from e2e_segpose.fusion.ground_truth import project_ground_truth
+from e2e_segpose.fusion.ground_truth import match_ground_truth, project_ground_truth
 from e2e_segpose.fusion.instances import detect_instances
 from e2e_segpose.fusion.ransac import ransac_poses
 from e2e_segpose.fusion.selection import image_correspondences
@@ -143,13 +144,13 @@ def estimate_all(
         image_size: ``(W, H)`` of the image the poses refer to, pixels (the network input may
             be a resized version of it).
         strategies: ``"NF"``, ``"HC"``, ``"B-n"`` (any n >= 1), ``"oracle"``, ``"wpnp"``
-            (``"wpnp-n"``), case-insensitive, or :class:`Strategy`; no repeats.
+            (``"wpnp-n"``), ``"wpnp-oracle"``, case-insensitive, or :class:`Strategy`; no repeats.
         configs: the fusion settings (None: the authors').
         obj_ids: ``K`` object ids of the classes (default ``1..K``).
         single_instance: at most one instance per class; with the default config this is
             exactly the authors' fusion.
-        ground_truth: read by ``oracle`` only (and required by it): per image, the ground-truth instances,
-            each an object with ``obj_id``, ``R (3, 3)``, ``t (3,)`` attributes (e.g.
+        ground_truth: read by ``oracle`` and ``wpnp-oracle`` only (and required by them): per image,
+            the ground-truth instances, each an object with ``obj_id``, ``R (3, 3)``, ``t (3,)`` attributes (e.g.
             ``Sample.instances``) or a tuple ``(obj_id, R, t)``. Instances of unknown objects
             are ignored.
         seed: RANSAC seed (the same for every instance).
@@ -159,8 +160,8 @@ def estimate_all(
         (``str(parse_strategy(s))``) in the given order.
 
     Raises:
-        ValueError: bad shapes, an unknown or repeated strategy, no config, or ``oracle``
-            without ``ground_truth``.
+        ValueError: bad shapes, an unknown or repeated strategy, no config, or ``oracle`` or
+            ``wpnp-oracle`` without ``ground_truth``.
     """
     parsed = [parse_strategy(s) for s in strategies]
     names = [str(s) for s in parsed]
@@ -195,7 +196,8 @@ def estimate_all(
                     ransac_poses(corrs, cameras[b], seed=seed, config=config) for b, corrs in enumerate(selections)
                 ]
                 if strategy.spec.refined:
-                    estimates.poses[name] = _refined(posed, kp3d, cameras, config)
+                    truth = _matched_truth(estimates.instances, gt_2d, ids) if strategy.spec.truth_weights else None
+                    estimates.poses[name] = _refined(posed, kp3d, cameras, config, truth)
                 else:
                     estimates.poses[name] = [[estimate for estimate, _ in image] for image in posed]
                 estimates.seconds[name] = time.perf_counter() - tic
@@ -204,11 +206,26 @@ def estimate_all(
     return results
 
 
+def _matched_truth(
+    instances: Sequence[Sequence[InstanceCells]],
+    ground_truth_2d: Sequence[Sequence[tuple[int, torch.Tensor]]],
+    obj_ids: Sequence[int],
+) -> list[dict[int, torch.Tensor]]:
+    """Per image, ``id(instance) -> (N, 2)`` true keypoints of the detected instances matched to a
+    ground-truth instance (:func:`~e2e_segpose.fusion.ground_truth.match_ground_truth`)."""
+    matched = []
+    for image, truth in zip(instances, ground_truth_2d):
+        pairs = zip(image, match_ground_truth(image, truth, obj_ids))
+        matched.append({id(inst): kp for inst, kp in pairs if kp is not None})
+    return matched
+
+
 def _refined(
     posed: Sequence[Sequence[tuple[PoseEstimate, Correspondences]]],
     keypoints_3d: torch.Tensor,
     cameras: torch.Tensor,
     config: FusionConfig,
+    truth: Sequence[dict[int, torch.Tensor]] | None = None,
 ) -> list[list[PoseEstimate]]:
     """The ``wpnp`` refinement of every image's RANSAC poses, all images in one batched call.
 
@@ -217,6 +234,8 @@ def _refined(
         keypoints_3d: ``(K, N, 3)`` float64 class keypoints, metres.
         cameras: ``(B, 3, 3)`` float64 intrinsics, one per image.
         config: the fusion settings (its ``wpnp_*`` fields set the refinement).
+        truth: ``wpnp-oracle``: per image, the true keypoints of its matched instances
+            (:func:`_matched_truth`); the others keep their RANSAC pose.
 
     Returns:
         Per image, its estimates refined (:func:`e2e_segpose.wpnp.refine_estimates`).
@@ -224,7 +243,10 @@ def _refined(
     flat = [(estimate, corr.instance) for image in posed for estimate, corr in image]
     counts = [len(image) for image in posed]
     image_of = torch.repeat_interleave(torch.arange(len(posed)), torch.tensor(counts, dtype=torch.long))
-    refined = iter(refine_estimates(flat, keypoints_3d, cameras[image_of], config))
+    truth_2d = None
+    if truth is not None:
+        truth_2d = [truth[b].get(id(corr.instance)) for b, image in enumerate(posed) for _, corr in image]
+    refined = iter(refine_estimates(flat, keypoints_3d, cameras[image_of], config, truth_2d))
     return [[next(refined) for _ in range(count)] for count in counts]
 
 

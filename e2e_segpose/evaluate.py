@@ -238,7 +238,7 @@ def evaluate(
         )
         for i in range(len(configs))
     ]
-    oracle = "oracle" in names
+    needs_truth = any(parse_strategy(name).spec.needs_ground_truth for name in names)
     progress = tqdm(total=len(samples), desc="evaluate", dynamic_ncols=True)
     for first in range(0, len(samples), batch_size):
         batch = [samples[i] for i in range(first, min(first + batch_size, len(samples)))]
@@ -253,7 +253,7 @@ def evaluate(
             configs=configs,
             obj_ids=obj_ids,
             single_instance=single_instance,
-            ground_truth=[oracle_truth(sample, objects, canonical_symmetric) for sample in batch] if oracle else None,
+            ground_truth=[oracle_truth(s, objects, canonical_symmetric) for s in batch] if needs_truth else None,
             seed=seed,
         )
         targets = [_grid_targets(s, objects, canonical_symmetric) for s in small]

@@ -18,6 +18,12 @@ threshold is then in pixels at the mean weight, and the normalisation keeps the 
 conditioning (and the end-to-end gradients) independent of how confident the network is
 overall, so confidences can neither collapse nor explode through the pose loss.
 
+``wpnp-oracle`` is the same refinement with each candidate weighted by its true error,
+``exp(-||x - x_gt|| / ORACLE_SCALE_PX)`` (:func:`truth_weights`; the ground-truth projection of
+its keypoint), under least squares (the weights already leave the outliers out; a robust kernel
+would also discount the best-weighted candidates): how far better weights alone could take
+``wpnp`` on the same candidates.
+
 All candidates of one keypoint share its 3D point, so they go to the layer as that point's
 candidate pixels (:func:`stacked_candidates`, ``x2d (I, N, C, 2)``): the layer sums over them
 onto the point once per evaluation, exactly, for least squares and for the robust kernels
@@ -44,6 +50,8 @@ __all__ = [
     "stacked_pnp_logits",
     "pnp_concentration",
     "normalise_weights",
+    "ORACLE_SCALE_PX",
+    "truth_weights",
     "candidate_problem",
     "refine_poses",
     "refine_estimates",
@@ -138,6 +146,27 @@ def normalise_weights(weight: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return weight / mean.clamp_min(eps).view((-1,) + (1,) * (weight.dim() - 1))
 
 
+ORACLE_SCALE_PX = 2.0
+"""Error, pixels, at which :func:`truth_weights` falls to ``1/e``."""
+
+
+def truth_weights(x2d: torch.Tensor, truth_2d: torch.Tensor, scale: float = ORACLE_SCALE_PX) -> torch.Tensor:
+    """``(I, N, C)`` weights ``exp(-||x2d - truth_2d|| / scale)`` of candidates ``x2d (I, N, C, 2)``, given
+    the true keypoints ``truth_2d (I, N, 2)`` (pixels): the ``wpnp-oracle`` weights.
+
+    Raises:
+        ValueError: the shapes do not match or ``scale`` is not positive.
+    """
+    if x2d.dim() != 4 or x2d.shape[-1] != 2 or tuple(truth_2d.shape) != (x2d.shape[0], x2d.shape[1], 2):
+        raise ValueError(
+            f"truth_weights: x2d must be (I, N, C, 2) and truth_2d (I, N, 2), got {tuple(x2d.shape)} "
+            f"and {tuple(truth_2d.shape)}"
+        )
+    if not scale > 0:
+        raise ValueError(f"truth_weights: scale must be > 0 pixels, got {scale}")
+    return torch.exp(-(x2d - truth_2d[:, :, None]).norm(dim=-1) / scale)
+
+
 def candidate_problem(
     instances: Sequence[InstanceCells],
     keypoints_3d: Sequence[torch.Tensor],
@@ -146,13 +175,16 @@ def candidate_problem(
     min_confidence: float = 0.0,
     top: int = 0,
     weight_power: float = 1.0,
+    truth_2d: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The weighted PnP problems of the instances: ``x3d (I, N, 3)``, ``x2d (I, N, C, 2)`` and
     ``weight (I, N, C)``, or ``(I, N, C, 2)`` (x, y) for instances of a network with the weight head.
 
     The weights are the confidences to ``weight_power``, 0 below ``min_confidence``; with the
     weight head, those (detached) times ``exp`` of the head's log-weights of the candidate
-    (:func:`stacked_pnp_logits`; a head at zero changes nothing). Normalised per instance
+    (:func:`stacked_pnp_logits`; a head at zero changes nothing). Given the instances' true
+    keypoints ``truth_2d (I, N, 2)`` (pixels), the same candidates are weighted by their true
+    errors instead (:func:`truth_weights`, detached). Normalised per instance
     (:func:`normalise_weights`), which makes the head's weights a softmax over the instance's
     candidates times their count. ``top`` keeps only each keypoint's most confident candidates
     (:func:`stacked_candidates`). In ``dtype``, differentiable w.r.t. the instances' keypoints
@@ -160,6 +192,9 @@ def candidate_problem(
     """
     x3d, x2d, confidence = (v.to(dtype) for v in stacked_candidates(instances, keypoints_3d, top))
     weight = _floored(confidence, min_confidence) ** weight_power
+    if truth_2d is not None:
+        truth = truth_weights(x2d.detach(), truth_2d.to(x2d.device, dtype))
+        return x3d, x2d, normalise_weights(torch.where(weight.detach() > 0, truth, torch.zeros_like(truth)))
     logits = stacked_pnp_logits(instances, top)
     if logits is not None:
         logits = logits.to(dtype)
@@ -181,16 +216,18 @@ def refine_poses(
     min_confidence: float = 0.0,
     top: int = 0,
     weight_power: float = 1.0,
+    truth_2d: torch.Tensor | None = None,
 ) -> PnPResult:
     """Weighted PnP over each instance's candidates (:func:`candidate_problem`) from ``R0 (I, 3, 3)``, ``t0 (I, 3)``.
 
-    ``K`` is ``(3, 3)`` or ``(I, 3, 3)`` (instances of several images may be refined together).
+    ``K`` is ``(3, 3)`` or ``(I, 3, 3)`` (instances of several images may be refined together);
+    ``truth_2d (I, N, 2)``, when given, weighs the candidates by their true errors (``wpnp-oracle``).
     The cost is least squares (``robust=None``) or a robust kernel of each candidate's weighted
     error. Runs in ``dtype`` (float64 for training, where the implicit gradients need the exact
     optimum; float32 is enough for inference, see :func:`refine_estimates`); differentiable
     w.r.t. the instances' keypoints and confidences (implicit gradients).
     """
-    settings = {"min_confidence": min_confidence, "top": top, "weight_power": weight_power}
+    settings = {"min_confidence": min_confidence, "top": top, "weight_power": weight_power, "truth_2d": truth_2d}
     x3d, x2d, weight = candidate_problem(instances, keypoints_3d, dtype=dtype, **settings)
     device = x3d.device
     K, R0, t0 = (v.to(device, dtype) for v in (K, R0, t0))
@@ -209,6 +246,7 @@ def refine_estimates(
     keypoints_3d: torch.Tensor,
     K: torch.Tensor,
     config: FusionConfig | None = None,
+    truth_2d: Sequence[torch.Tensor | None] | None = None,
 ) -> list[PoseEstimate]:
     """The ``wpnp`` refinement of RANSAC-EPnP estimates (:func:`e2e_segpose.estimate.estimate_poses`).
 
@@ -219,40 +257,53 @@ def refine_estimates(
         K: ``(3, 3)`` float64 camera of the image the keypoints are expressed in, or
             ``(len(estimates), 3, 3)``, one per estimate.
         config: the fusion settings whose ``wpnp_*`` fields set the refinement (None: the defaults).
+        truth_2d: ``wpnp-oracle``: per estimate, the ``(N, 2)`` true keypoints (pixels) of its
+            matched ground-truth instance, or None for an unmatched one; the candidates are then
+            weighted by their true errors (:func:`truth_weights`) under least squares, whatever
+            ``config.wpnp_kernel``, and unmatched estimates are kept.
 
     Returns:
         The estimates with refined poses where the weighted PnP converged.
+
+    Raises:
+        ValueError: ``truth_2d`` is not one entry per estimate.
 
     The solve runs in float32 (step tolerance ``1e-5`` of the pose's scale,
     :func:`e2e_segpose.layers.default_tol`); ``tests/test_wpnp.py`` checks its translations
     against the float64 optimum on a noisy scene.
     """
-    if not estimates:
-        return []
-    instances = [inst for _, inst in estimates]
+    if truth_2d is not None and len(truth_2d) != len(estimates):
+        raise ValueError(f"truth_2d: one entry per estimate ({len(estimates)}), got {len(truth_2d)}")
+    chosen = [i for i in range(len(estimates)) if truth_2d is None or truth_2d[i] is not None]
+    if not chosen:
+        return [estimate for estimate, _ in estimates]
+    instances = [estimates[i][1] for i in chosen]
     kp3d = [keypoints_3d[inst.class_index - 1] for inst in instances]
-    R0 = torch.from_numpy(np.stack([e.R for e, _ in estimates]))
-    t0 = torch.from_numpy(np.stack([e.t for e, _ in estimates]))
+    R0 = torch.from_numpy(np.stack([estimates[i][0].R for i in chosen]))
+    t0 = torch.from_numpy(np.stack([estimates[i][0].t for i in chosen]))
+    K = K[chosen] if K.dim() == 3 else K
+    truth = None if truth_2d is None else torch.stack([torch.as_tensor(truth_2d[i]) for i in chosen])
     config = config or FusionConfig()
     settings = {
-        "robust": config.wpnp_robust,
+        "robust": config.wpnp_robust if truth is None else None,
         "min_confidence": config.wpnp_min_confidence,
         "top": config.wpnp_top,
         "weight_power": config.wpnp_weight_power,
+        "truth_2d": truth,
     }
     with torch.inference_mode():  # only numpy leaves: no autograd bookkeeping (version counters, views)
         result = refine_poses(instances, kp3d, R0, t0, K, dtype=torch.float32, **settings)
     R, t = result.R.cpu().double().numpy(), result.t.cpu().double().numpy()
-    refined = []
-    for i, ((estimate, inst), converged) in enumerate(zip(estimates, result.converged.tolist())):
+    refined = [estimate for estimate, _ in estimates]
+    for j, (i, converged) in enumerate(zip(chosen, result.converged.tolist())):
         if converged:
+            inst = estimates[i][1]
             candidates = inst.num_cells * inst.keypoints.shape[1]
-            estimate = replace(
-                estimate,
-                R=R[i].copy(),
-                t=t[i].copy(),
+            refined[i] = replace(
+                refined[i],
+                R=R[j].copy(),
+                t=t[j].copy(),
                 num_correspondences=candidates,
                 inliers=np.arange(candidates),  # all weighted, none rejected
             )
-        refined.append(estimate)
     return refined

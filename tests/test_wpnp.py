@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -20,6 +21,7 @@ from e2e_segpose.wpnp import (
     refine_estimates,
     refine_poses,
     stacked_candidates,
+    truth_weights,
 )
 
 from synthetic_outputs import BOX, CAMERA, IMAGE_SIZE, one_object_scene, with_gradients
@@ -225,3 +227,66 @@ def test_the_weight_heads_logits_weigh_each_axis_and_take_the_gradient_from_the_
     [top] = detach_to_cpu([inst])
     torch.testing.assert_close(top.pnp_logits, inst.pnp_logits.detach())
     torch.testing.assert_close(top.pnp_scale_logits, inst.pnp_scale_logits.detach())
+
+
+def _confidently_biased_scene(seed: int):
+    """Every cell predicts the true keypoints at confidence 0.5, but the upper half of the rows, at
+    confidence 0.98, predicts them drawn 15 % towards their centre (the object seen too far away)."""
+    scene, R, t, kp, rows, cols = one_object_scene(np.random.default_rng(seed))
+    scene.paint(1, kp, rows, cols, conf_logit=0.0)
+    shrunk = kp.mean(0) + 0.85 * (kp - kp.mean(0))
+    upper = slice(rows.start, (rows.start + rows.stop) // 2)
+    scene.paint(1, shrunk, upper, cols, conf_logit=4.0)
+    return scene, R, t
+
+
+def test_oracle_weights_recover_the_pose_that_confidently_biased_candidates_move():
+    scene, R, t = _confidently_biased_scene(8)
+    output = scene.output()
+    truth = [[(1, R, t)]]
+    [[wpnp]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp")
+    [[oracle]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle", ground_truth=truth)
+    assert wpnp.t[2] > 1.1 * t[2]  # the confident cells win: the object is placed too far
+    assert _reprojection_error(oracle.R, oracle.t, R, t) < 0.3 and abs(oracle.t[2] - t[2]) < 0.005
+    [[five]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle-5", ground_truth=truth)
+    assert abs(five.t[2] - t[2]) < 0.005
+    # least squares whatever the kernel of wpnp: the same pose under the Cauchy and the l2 setting
+    l2 = FusionConfig(wpnp_kernel="l2")
+    [[same]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle", ground_truth=truth, config=l2)
+    np.testing.assert_array_equal(same.t, oracle.t)
+    with pytest.raises(ValueError, match="oracle.*ground truth"):
+        estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle")
+
+
+def test_an_instance_without_a_matched_ground_truth_keeps_its_start_pose():
+    scene, R, t = _confidently_biased_scene(9)
+    output = scene.output()
+    [[b10]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "B-10")
+    [[kept]] = estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle", ground_truth=[[]])
+    np.testing.assert_array_equal(kept.R, b10.R)
+    np.testing.assert_array_equal(kept.t, b10.t)
+    [[instance]] = detect_instances(output, IMAGE_SIZE)
+    with pytest.raises(ValueError, match="truth_2d: one entry per estimate"):
+        refine_estimates([(b10, instance)], torch.from_numpy(BOX[None]), torch.from_numpy(CAMERA), truth_2d=[])
+
+
+def test_truth_weights_are_exp_of_the_error_over_the_scale_and_leave_padding_out():
+    x2d = torch.tensor([[[[3.0, 4.0], [0.0, 2.0]]]])  # (I=1, N=1, C=2, 2)
+    truth = torch.zeros(1, 1, 2)
+    torch.testing.assert_close(truth_weights(x2d, truth), torch.tensor([[[math.exp(-2.5), math.exp(-1.0)]]]))
+    wider = torch.tensor([[[math.exp(-1.0), math.exp(-0.4)]]])
+    torch.testing.assert_close(truth_weights(x2d, truth, scale=5.0), wider)
+    with pytest.raises(ValueError, match="truth_2d \\(I, N, 2\\)"):
+        truth_weights(x2d, torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="scale must be > 0"):
+        truth_weights(x2d, truth, scale=0.0)
+    output = one_object_scene(np.random.default_rng(4))[0].output()
+    [[inst]] = detect_instances(output, IMAGE_SIZE)
+    small = instance_from_cells(output, 0, inst.cells[:3], 1, IMAGE_SIZE)
+    kp3d = [torch.from_numpy(BOX)] * 2
+    _, x2d, _ = candidate_problem([inst, small], kp3d)
+    exact = x2d[:, :, 0]  # each instance's first cell as the truth: its candidates weigh most
+    _, _, weight = candidate_problem([inst, small], kp3d, truth_2d=exact)
+    assert (weight[1, :, 3:] == 0).all() and (weight[1, :, :3] > 0).all()
+    expected = truth_weights(x2d, exact)[0]
+    torch.testing.assert_close(weight[0], expected / expected.mean())

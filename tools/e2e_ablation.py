@@ -1,7 +1,8 @@
 """The end-to-end ablation table: a baseline and fine-tuned checkpoints, B-10 and wpnp, paired against B-10.
 
-Scores the baseline checkpoint with ``B-10``, ``wpnp`` under least squares (``wpnp_kernel="l2"``)
-and ``wpnp`` with its default robust kernel, and every fine-tuned checkpoint given with
+Scores the baseline checkpoint with ``B-10``, ``wpnp`` under least squares (``wpnp_kernel="l2"``),
+``wpnp`` with its default robust kernel and ``wpnp-oracle`` (the same refinement weighted by the
+true keypoint errors: the headroom of better weights), and every fine-tuned checkpoint given with
 ``--run LABEL=CHECKPOINT`` (repeat a label for the seeds of one recipe) with ``B-10`` and
 ``wpnp``, all on one held-out split at the authors' thresholds. Each row: REP-5px, ADD-0.1d,
 posed instances, the median estimated-over-true depth, and the instances gained and lost by
@@ -37,13 +38,13 @@ from e2e_segpose.reports.comparison import with_ablation_block
 from e2e_segpose.trained import load_trained
 
 
-def _scored(checkpoint: str, dataset: BopDataset, configs: list[FusionConfig], batch_size: int) -> list[dict]:
-    """``{strategy: StrategyResults}`` per config for ``checkpoint`` on ``dataset`` (B-10 and wpnp)."""
+def _scored(
+    checkpoint: str, dataset: BopDataset, configs: list[FusionConfig], batch_size: int, strategies: list[str]
+) -> list[dict]:
+    """``{strategy: StrategyResults}`` per config for ``checkpoint`` on ``dataset``."""
     trained = load_trained(checkpoint, dataset.objects, device="cpu")
     samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size)
-    evaluations = evaluate_trained(
-        trained, samples, strategies=["B-10", "wpnp"], configs=configs, batch_size=batch_size
-    )
+    evaluations = evaluate_trained(trained, samples, strategies=strategies, configs=configs, batch_size=batch_size)
     return [evaluation.strategies for evaluation in evaluations]
 
 
@@ -91,17 +92,18 @@ def main() -> None:
 
     dataset = BopDataset(args.data, args.split)
     least_squares, robust = FusionConfig(wpnp_kernel="l2"), FusionConfig()
-    plain, refined = _scored(args.baseline, dataset, [least_squares, robust], args.batch_size)
+    [plain] = _scored(args.baseline, dataset, [least_squares], args.batch_size, ["B-10", "wpnp"])
+    [refined] = _scored(args.baseline, dataset, [robust], args.batch_size, ["B-10", "wpnp", "wpnp-oracle"])
     reference = plain["B-10"]
+    kernel = f"{robust.wpnp_kernel}, {robust.wpnp_threshold:g} px"
     rows = [
         _row("baseline", "B-10", reference, reference, "-"),
         _row("baseline", "wpnp (least squares)", plain["wpnp"], reference, "-"),
-        _row(
-            "baseline", f"wpnp ({robust.wpnp_kernel}, {robust.wpnp_threshold:g} px)", refined["wpnp"], reference, "-"
-        ),
+        _row("baseline", f"wpnp ({kernel})", refined["wpnp"], reference, "-"),
+        _row("baseline", "wpnp-oracle (true-error weights, least squares)", refined["wpnp-oracle"], reference, "-"),
     ]
     for label, path in runs:
-        [scores] = _scored(path, dataset, [robust], args.batch_size)
+        [scores] = _scored(path, dataset, [robust], args.batch_size, ["B-10", "wpnp"])
         training = _training(path)
         rows += [_row(label, name, scores[name], reference, training) for name in ("B-10", "wpnp")]
 

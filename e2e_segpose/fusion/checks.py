@@ -79,9 +79,9 @@ def pixel_scale(
 
 
 def check_ground_truth(ground_truth: Sequence[object] | None, batch: int) -> None:
-    """The oracle's ground truth: one entry per image of the batch."""
+    """The ground truth of the oracle strategies: one entry per image of the batch."""
     if ground_truth is None:
-        raise ValueError("ground_truth: the oracle strategy needs the ground truth of every image")
+        raise ValueError("ground_truth: the oracle strategies (oracle, wpnp-oracle) need every image's ground truth")
     if len(ground_truth) != batch:
         raise ValueError(f"ground_truth must have one entry per image ({batch}), got {len(ground_truth)}")
 

@@ -101,7 +101,7 @@ def image_correspondences(
             give no correspondences.
         config: thresholds.
     """
-    oracle = strategy.spec.needs_ground_truth
+    oracle = strategy.spec.selection == "oracle"
     gts = match_ground_truth(instances, ground_truth_2d, obj_ids) if oracle else [None] * len(instances)
     return [
         select_correspondences(
@@ -156,7 +156,7 @@ def correspondences(
     batch, num_classes, num_kp = check_output(output)
     kp3d = as_tensor(keypoints_3d, "keypoints_3d", (num_classes - 1, num_kp, 3), output.kp_offsets.device)
     ids = check_obj_ids(obj_ids, num_classes - 1)
-    if strategy.spec.needs_ground_truth:
+    if strategy.spec.selection == "oracle":
         check_ground_truth(ground_truth_2d, batch)
     detected = detect_instances(output, image_size, single_instance=single_instance, config=config)
     return [

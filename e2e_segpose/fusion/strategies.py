@@ -5,7 +5,8 @@
 (:mod:`e2e_segpose.fusion.selection`: the ``n`` most confident per keypoint, the cell nearest the
 instance's centre, or the candidate nearest the ground truth) and whether the strategy dispatch
 (:mod:`e2e_segpose.estimate`) refines its RANSAC-EPnP poses with the weighted PnP
-(:mod:`e2e_segpose.wpnp`). :func:`parse_strategy`, the commands' ``--help``
+(:mod:`e2e_segpose.wpnp`), weighing the candidates by confidence or, for ``wpnp-oracle``, by
+their true errors (the weighting's upper bound). :func:`parse_strategy`, the commands' ``--help``
 (:data:`STRATEGY_FORMS`), stage 2 and the dispatch all read it. This module imports neither torch
 nor NumPy, so the command line can list the strategies without loading them.
 """
@@ -35,6 +36,9 @@ class StrategyKind:
             numbered: 1).
         refined: its RANSAC-EPnP poses are refined by the weighted PnP over every candidate
             (:func:`e2e_segpose.wpnp.refine_estimates`).
+        truth_weights: the refinement weighs each candidate by its distance from the ground-truth
+            projection of its keypoint instead of its confidence (:func:`e2e_segpose.wpnp.truth_weights`;
+            needs the ground truth): how far better weights alone could take ``wpnp``.
     """
 
     kind: str
@@ -43,11 +47,12 @@ class StrategyKind:
     numbered: bool = False
     default_n: int | None = None
     refined: bool = False
+    truth_weights: bool = False
 
     @property
     def needs_ground_truth(self) -> bool:
-        """Whether its selection reads the ground truth (the oracle)."""
-        return self.selection == "oracle"
+        """Whether it reads the ground truth (its selection, ``oracle``, or its weights, ``wpnp-oracle``)."""
+        return self.selection == "oracle" or self.truth_weights
 
     def name(self, n: int) -> str:
         """The canonical name with ``n`` candidates per keypoint (``B-10``, ``wpnp``, ``wpnp-5``, ``NF``)."""
@@ -75,6 +80,15 @@ STRATEGY_KINDS: dict[str, StrategyKind] = {
         StrategyKind("B", "confident", "B-<n> (n >= 1, e.g. B-10)", numbered=True),
         StrategyKind("oracle", "oracle", "oracle"),
         StrategyKind("wpnp", "confident", "wpnp or wpnp-<n>", numbered=True, default_n=10, refined=True),
+        StrategyKind(
+            "wpnp-oracle",
+            "confident",
+            "wpnp-oracle or wpnp-oracle-<n>",
+            numbered=True,
+            default_n=10,
+            refined=True,
+            truth_weights=True,
+        ),
     )
 }
 """The fusion strategies, by :attr:`StrategyKind.kind`; a new strategy is one entry here."""
@@ -91,7 +105,8 @@ class Strategy:
         kind: a key of :data:`STRATEGY_KINDS`: ``"NF"`` (no fusion), ``"HC"`` (highest
             confidence), ``"B"`` (n most confident), ``"oracle"`` (closest to the ground truth) or
             ``"wpnp"`` (``B-n`` RANSAC-EPnP, then the weighted PnP over all the instance's
-            candidates; :mod:`e2e_segpose.wpnp`).
+            candidates; :mod:`e2e_segpose.wpnp`) or ``"wpnp-oracle"`` (the same with weights
+            from the true keypoint errors).
         n: candidates per keypoint for ``"B"`` and the ``"wpnp"`` start (1 for the others).
     """
 
@@ -108,7 +123,8 @@ class Strategy:
 
 
 def parse_strategy(strategy: str | Strategy) -> Strategy:
-    """Parse ``"NF"``, ``"HC"``, ``"B-10"``, ``"b-5"``, ``"oracle"``, ``"wpnp"``, ``"wpnp-5"`` (case-insensitive).
+    """Parse ``"NF"``, ``"HC"``, ``"B-10"``, ``"b-5"``, ``"oracle"``, ``"wpnp"``, ``"wpnp-5"``, ``"wpnp-oracle"``
+    (case-insensitive).
 
     Raises:
         ValueError: for any other name, listing the valid forms.

@@ -20,6 +20,11 @@ def test_wpnp_names():
     assert parse_strategy("wpnp") == Strategy("wpnp", 10)
     assert parse_strategy("WPnP-5") == Strategy("wpnp", 5)
     assert str(parse_strategy("wpnp")) == "wpnp" and str(parse_strategy("wpnp-3")) == "wpnp-3"
+    assert parse_strategy("WPnP-Oracle") == Strategy("wpnp-oracle", 10)
+    assert str(parse_strategy("wpnp-oracle-5")) == "wpnp-oracle-5"
+    oracle, weighted = parse_strategy("wpnp-oracle").spec, parse_strategy("wpnp").spec
+    assert oracle.needs_ground_truth and oracle.selection == "confident" and oracle.refined
+    assert not weighted.needs_ground_truth
 
 
 @pytest.mark.parametrize("name", ["B-0", "B10", "best", "B-x", "", "NF-2"])
