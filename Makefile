@@ -44,7 +44,8 @@ demo-network: $(STAMP)
 	$(BIN)/segpose --threads 1 train demo --data $(DEMO_NET_OUT)/data --out $(DEMO_NET_OUT)/train --resume --epochs 100
 	$(BIN)/segpose export $(DEMO_NET_OUT)/train/checkpoint.pt $(DEMO_NET_OUT)/demo.pt
 
-# Baseline vs end-to-end fine-tuned, B-10 vs wpnp, from the demo's checkpoint -> docs/results.md,
+# Baseline vs end-to-end fine-tuned, B-10 vs wpnp (and wpnp-oracle, the same refinement weighted by
+# the true keypoint errors: the headroom of better weights), from the demo's checkpoint -> docs/results.md,
 # at the authors' keypoint-confidence threshold (COMPARE_CONF=0 relaxes it). With the shipped
 # fine-tuned network (FINETUNED) it is evaluated as it is (minutes); without it, `segpose compare`
 # first fine-tunes for 6000 samples with train/recipes/e2e_demo.toml.
@@ -53,7 +54,7 @@ FINETUNED ?= train/pretrained/demo_e2e.pt
 
 compare: $(STAMP)
 	$(BIN)/segpose compare --baseline $(DEMO_OUT)/train/checkpoint.pt --data $(DEMO_OUT)/data \
-		--out $(DEMO_OUT)/compare $(if $(COMPARE_CONF),--conf-threshold $(COMPARE_CONF)) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
+		--out $(DEMO_OUT)/compare --strategies B-10,wpnp,wpnp-oracle $(if $(COMPARE_CONF),--conf-threshold $(COMPARE_CONF)) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
 
 # Reproduces train/pretrained/demo_e2e.pt: the demo checkpoint fine-tuned end to end with
 # train/recipes/e2e_demo_full.toml (60,000 samples, about 4 h on one core here; resumable: re-run the same command).

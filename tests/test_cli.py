@@ -251,18 +251,21 @@ def test_compare_writes_the_table_the_keypoints_and_the_fine_tuning_log(trained,
     again.write_text(with_ablation_block("an old page\n", "## Ablation\n\n| kept |\n"))  # compare keeps it
     args = ["compare", "--baseline", str(trained), "--finetuned", str(shipped), "--data", str(tiny_root)]
     args += ["--split", "train", "--out", str(tmp_path / "cmp2"), "--results", str(again), "--conf-threshold", "0"]
-    assert main(args) == 0
+    assert main(args + ["--strategies", "B-10,wpnp,wpnp-oracle"]) == 0  # as `make compare` runs it
     assert not (tmp_path / "cmp2" / "finetune").exists()
     rerun = again.read_text()
     assert f"fine-tuned checkpoint `{shipped}`" in rerun and "| fine-tuned | wpnp |" in rerun
+    assert "| baseline | wpnp-oracle |" in rerun and "| fine-tuned | wpnp-oracle |" in rerun
     assert table_rows(rerun) == table_rows(text)
     assert ablation_block(rerun) == "## Ablation\n\n| kept |\n" and "an old page" not in rerun
 
 
 def table_rows(text: str) -> list[str]:
-    """The rows of the first Markdown table of ``text`` without the timing column."""
+    """The B-10 and wpnp rows of the first Markdown table of ``text`` without the timing column."""
     lines = [
-        line for line in text.splitlines() if line.startswith("| baseline |") or line.startswith("| fine-tuned |")
+        line
+        for line in text.splitlines()
+        if line.startswith(("| baseline |", "| fine-tuned |")) and line.split("|")[2].strip() in ("B-10", "wpnp")
     ]
     return ["|".join(cell for k, cell in enumerate(line.split("|")) if k != 8) for line in lines[:4]]
 
