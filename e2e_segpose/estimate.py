@@ -271,7 +271,7 @@ def estimate_poses(
         Per image, a list of :class:`PoseEstimate`.
 
     Raises:
-        ValueError: bad shapes, an unknown strategy, or ``oracle`` without ``ground_truth``.
+        ValueError: bad shapes, an unknown strategy, or ``oracle`` or ``wpnp-oracle`` without ``ground_truth``.
     """
     [estimates] = estimate_all(
         output,

@@ -146,7 +146,8 @@ class Predictor:
 
         Args:
             image: ``(H, W, 3)`` uint8 RGB of the camera's size (``image_size``).
-            strategy: the fusion strategy (``"oracle"`` selects with ``ground_truth``).
+            strategy: the fusion strategy (``"oracle"`` selects with ``ground_truth``, ``"wpnp-oracle"``
+                weighs with it).
             figure: where to write the figure (PNG), if anywhere.
             title: the figure's title.
             ground_truth: ``(obj_id, R (3, 3), t (3,))`` or ``(obj_id, R, t, visible)`` per

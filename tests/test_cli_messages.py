@@ -91,8 +91,10 @@ def test_the_help_lists_the_valid_strategies(command, capsys):
 
 
 def test_every_strategy_form_the_help_lists_parses():
-    forms = re.findall(r"(?<![\w-])(NF|HC|B-<n>|oracle|wpnp-<n>|wpnp)(?![\w-])", STRATEGY_FORMS)
-    assert sorted(set(forms)) == ["B-<n>", "HC", "NF", "oracle", "wpnp", "wpnp-<n>"]
+    pattern = r"(?<![\w-])(NF|HC|B-<n>|oracle|wpnp-oracle-<n>|wpnp-oracle|wpnp-<n>|wpnp)(?![\w-])"
+    forms = re.findall(pattern, STRATEGY_FORMS)
+    expected = ["B-<n>", "HC", "NF", "oracle", "wpnp", "wpnp-<n>", "wpnp-oracle", "wpnp-oracle-<n>"]
+    assert sorted(set(forms)) == expected
     examples = [form.replace("<n>", "3") for form in forms]
     assert [str(parse_strategy(name)) for name in examples] == examples
 

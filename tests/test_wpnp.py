@@ -258,6 +258,28 @@ def test_oracle_weights_recover_the_pose_that_confidently_biased_candidates_move
         estimate_poses(output, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle")
 
 
+def test_a_batch_refines_the_matched_instances_with_their_own_camera_and_keeps_the_others():
+    """Two images with their own cameras, ground truth for the second only: the first keeps its B-10
+    pose, the second gets the pose it gets alone (with its camera)."""
+    scenes = [_confidently_biased_scene(seed) for seed in (8, 9)]
+    outputs = [scene.output() for scene, _, _ in scenes]
+    batch = type(outputs[0])(
+        *(torch.cat(parts) for parts in zip(*(vars(o).values() for o in outputs)) if None not in parts)
+    )
+    cameras = np.stack([CAMERA, CAMERA * np.array([[1.1], [1.1], [1.0]])])
+    truth = [(1, scenes[1][1], scenes[1][2])]
+    [[start], _] = estimate_poses(batch, BOX[None], cameras, IMAGE_SIZE, "B-10")
+    [[first], [second]] = estimate_poses(
+        batch, BOX[None], cameras, IMAGE_SIZE, "wpnp-oracle", ground_truth=[[], truth]
+    )
+    [[alone]] = estimate_poses(outputs[1], BOX[None], cameras[1], IMAGE_SIZE, "wpnp-oracle", ground_truth=[truth])
+    [[other_camera]] = estimate_poses(outputs[1], BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle", ground_truth=[truth])
+    np.testing.assert_array_equal(first.t, start.t)
+    np.testing.assert_allclose(second.t, alone.t, atol=1e-6)
+    np.testing.assert_allclose(second.R, alone.R, atol=1e-6)
+    assert np.abs(other_camera.t - alone.t).max() > 0.01  # the camera matters: the batch used the right one
+
+
 def test_an_instance_without_a_matched_ground_truth_keeps_its_start_pose():
     scene, R, t = _confidently_biased_scene(9)
     output = scene.output()
@@ -280,6 +302,13 @@ def test_truth_weights_are_exp_of_the_error_over_the_scale_and_leave_padding_out
         truth_weights(x2d, torch.zeros(1, 2))
     with pytest.raises(ValueError, match="scale must be > 0"):
         truth_weights(x2d, truth, scale=0.0)
+    # with the real candidates given, each instance's best weighs 1: far-off ones do not underflow
+    far = torch.tensor([[[[500.0, 0.0], [502.0, 0.0], [0.0, 0.0]]]], dtype=torch.float64)
+    used = torch.tensor([[[True, True, False]]])
+    torch.testing.assert_close(
+        truth_weights(far, truth.double(), used=used), far.new_tensor([[[1.0, math.exp(-1.0), 0.0]]])
+    )
+    assert truth_weights(far.float(), truth, used=None)[0, 0, :2].eq(0).all()  # what it avoids
     output = one_object_scene(np.random.default_rng(4))[0].output()
     [[inst]] = detect_instances(output, IMAGE_SIZE)
     small = instance_from_cells(output, 0, inst.cells[:3], 1, IMAGE_SIZE)

@@ -92,8 +92,8 @@ def main() -> None:
 
     dataset = BopDataset(args.data, args.split)
     least_squares, robust = FusionConfig(wpnp_kernel="l2"), FusionConfig()
-    [plain] = _scored(args.baseline, dataset, [least_squares], args.batch_size, ["B-10", "wpnp"])
-    [refined] = _scored(args.baseline, dataset, [robust], args.batch_size, ["B-10", "wpnp", "wpnp-oracle"])
+    strategies = ["B-10", "wpnp", "wpnp-oracle"]  # wpnp-oracle: least squares under either config
+    plain, refined = _scored(args.baseline, dataset, [least_squares, robust], args.batch_size, strategies)
     reference = plain["B-10"]
     kernel = f"{robust.wpnp_kernel}, {robust.wpnp_threshold:g} px"
     rows = [

@@ -1,4 +1,4 @@
-"""The oracle's ground truth: projected keypoints of the true poses, matched to the detected instances."""
+"""The oracle strategies' ground truth: projected keypoints of the true poses, matched to the detected instances."""
 
 from __future__ import annotations
 
