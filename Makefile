@@ -57,7 +57,8 @@ compare: $(STAMP)
 		--out $(DEMO_OUT)/compare --strategies B-10,wpnp,wpnp-oracle $(if $(COMPARE_CONF),--conf-threshold $(COMPARE_CONF)) $(if $(wildcard $(FINETUNED)),--finetuned $(FINETUNED))
 
 # Reproduces train/pretrained/demo_e2e.pt: the demo checkpoint fine-tuned end to end with
-# train/recipes/e2e_demo_full.toml (60,000 samples, about 4 h on one core here; resumable: re-run the same command).
+# train/recipes/e2e_demo_full.toml (60,000 samples: about 2.5 h on one core here, under 2 h with `--threads 2`
+# on two; resumable: re-run the same command).
 COMPARE_NET_OUT ?= compare_network
 
 compare-network: $(STAMP)
