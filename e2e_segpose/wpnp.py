@@ -151,16 +151,16 @@ ORACLE_SCALE_PX = 2.0
 
 
 def truth_weights(
-    x2d: torch.Tensor, truth_2d: torch.Tensor, scale: float = ORACLE_SCALE_PX, used: torch.Tensor | None = None
+    x2d: torch.Tensor, truth_2d: torch.Tensor, used: torch.Tensor, scale: float = ORACLE_SCALE_PX
 ) -> torch.Tensor:
     """``(I, N, C)`` weights ``exp(-||x2d - truth_2d|| / scale)`` of candidates ``x2d (I, N, C, 2)``, given
-    the true keypoints ``truth_2d (I, N, 2)`` (pixels): the ``wpnp-oracle`` weights.
+    the true keypoints ``truth_2d (I, N, 2)`` (pixels): the ``wpnp-oracle`` weights; 0 outside
+    ``used (I, N, C)`` bool (the instance's real candidates, not padding).
 
-    With ``used (I, N, C)`` bool (the instance's real candidates, not padding), each instance's
-    weights are divided by ``exp(-e_min / scale)``, ``e_min`` its smallest error among them (its
-    best candidate weighs 1), so that an instance whose candidates are all far off does not
-    underflow to zero weight; a common factor per instance, it leaves the normalised weights and
-    the least-squares pose unchanged. The entries outside ``used`` are 0.
+    Each instance's weights are divided by ``exp(-e_min / scale)``, ``e_min`` its smallest error
+    among its used candidates (its best candidate weighs 1), so that an instance whose candidates
+    are all far off does not underflow to zero weight; a common factor per instance, it leaves the
+    normalised weights and the least-squares pose unchanged.
 
     Raises:
         ValueError: the shapes do not match or ``scale`` is not positive.
@@ -173,8 +173,6 @@ def truth_weights(
     if not scale > 0:
         raise ValueError(f"truth_weights: scale must be > 0 pixels, got {scale}")
     error = (x2d - truth_2d[:, :, None]).norm(dim=-1)
-    if used is None:
-        return torch.exp(-error / scale)
     best = torch.where(used, error, torch.full_like(error, torch.inf)).flatten(1).amin(-1).view(-1, 1, 1)
     return torch.where(used, torch.exp(-(error - best) / scale), torch.zeros_like(error))
 
@@ -205,7 +203,7 @@ def candidate_problem(
     x3d, x2d, confidence = (v.to(dtype) for v in stacked_candidates(instances, keypoints_3d, top))
     weight = _floored(confidence, min_confidence) ** weight_power
     if truth_2d is not None:
-        truth = truth_weights(x2d.detach(), truth_2d.to(x2d.device, dtype), used=weight.detach() > 0)
+        truth = truth_weights(x2d.detach(), truth_2d.to(x2d.device, dtype), weight.detach() > 0)
         return x3d, x2d, normalise_weights(truth)
     logits = stacked_pnp_logits(instances, top)
     if logits is not None:

@@ -293,22 +293,20 @@ def test_an_instance_without_a_matched_ground_truth_keeps_its_start_pose():
 
 
 def test_truth_weights_are_exp_of_the_error_over_the_scale_and_leave_padding_out():
-    x2d = torch.tensor([[[[3.0, 4.0], [0.0, 2.0]]]])  # (I=1, N=1, C=2, 2)
-    truth = torch.zeros(1, 1, 2)
-    torch.testing.assert_close(truth_weights(x2d, truth), torch.tensor([[[math.exp(-2.5), math.exp(-1.0)]]]))
-    wider = torch.tensor([[[math.exp(-1.0), math.exp(-0.4)]]])
-    torch.testing.assert_close(truth_weights(x2d, truth, scale=5.0), wider)
+    x2d = torch.tensor([[[[3.0, 4.0], [0.0, 2.0]]]])  # (I=1, N=1, C=2, 2): errors 5 and 2 px
+    truth, used = torch.zeros(1, 1, 2), torch.ones(1, 1, 2, dtype=torch.bool)
+    # relative to the instance's best candidate, which weighs 1
+    torch.testing.assert_close(truth_weights(x2d, truth, used), torch.tensor([[[math.exp(-1.5), 1.0]]]))
+    wider = torch.tensor([[[math.exp(-0.6), 1.0]]])
+    torch.testing.assert_close(truth_weights(x2d, truth, used, scale=5.0), wider)
     with pytest.raises(ValueError, match="truth_2d \\(I, N, 2\\)"):
-        truth_weights(x2d, torch.zeros(1, 2))
+        truth_weights(x2d, torch.zeros(1, 2), used)
     with pytest.raises(ValueError, match="scale must be > 0"):
-        truth_weights(x2d, truth, scale=0.0)
-    # with the real candidates given, each instance's best weighs 1: far-off ones do not underflow
-    far = torch.tensor([[[[500.0, 0.0], [502.0, 0.0], [0.0, 0.0]]]], dtype=torch.float64)
-    used = torch.tensor([[[True, True, False]]])
-    torch.testing.assert_close(
-        truth_weights(far, truth.double(), used=used), far.new_tensor([[[1.0, math.exp(-1.0), 0.0]]])
-    )
-    assert truth_weights(far.float(), truth, used=None)[0, 0, :2].eq(0).all()  # what it avoids
+        truth_weights(x2d, truth, used, scale=0.0)
+    # candidates 500 px off do not underflow in float32 (exp(-250) does); padding weighs 0
+    far = torch.tensor([[[[500.0, 0.0], [502.0, 0.0], [0.0, 0.0]]]])
+    some = torch.tensor([[[True, True, False]]])
+    torch.testing.assert_close(truth_weights(far, truth, some), torch.tensor([[[1.0, math.exp(-1.0), 0.0]]]))
     output = one_object_scene(np.random.default_rng(4))[0].output()
     [[inst]] = detect_instances(output, IMAGE_SIZE)
     small = instance_from_cells(output, 0, inst.cells[:3], 1, IMAGE_SIZE)
@@ -317,5 +315,6 @@ def test_truth_weights_are_exp_of_the_error_over_the_scale_and_leave_padding_out
     exact = x2d[:, :, 0]  # each instance's first cell as the truth: its candidates weigh most
     _, _, weight = candidate_problem([inst, small], kp3d, truth_2d=exact)
     assert (weight[1, :, 3:] == 0).all() and (weight[1, :, :3] > 0).all()
-    expected = truth_weights(x2d, exact)[0]
+    errors = (x2d[0] - exact[0, :, None]).norm(dim=-1)
+    expected = torch.exp(-errors / 2.0)  # the best candidate's error is 0: no shift
     torch.testing.assert_close(weight[0], expected / expected.mean())
