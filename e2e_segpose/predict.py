@@ -121,7 +121,7 @@ class Predictor:
         strategy: str = "B-10",
         figure: str | Path | None = None,
         title: str = "",
-        ground_truth: Sequence[Sequence[Any]] = (),
+        ground_truth: Sequence[Sequence[Any]] | None = None,
         config: FusionConfig | None = None,
     ) -> list[dict[str, Any]]:
         """Poses in ``image (H, W, 3)`` uint8 RGB, as JSON-ready dicts (:meth:`predict_timed` without the time)."""
@@ -133,7 +133,7 @@ class Predictor:
         strategy: str = "B-10",
         figure: str | Path | None = None,
         title: str = "",
-        ground_truth: Sequence[Sequence[Any]] = (),
+        ground_truth: Sequence[Sequence[Any]] | None = None,
         config: FusionConfig | None = None,
     ) -> tuple[list[dict[str, Any]], float]:
         """Poses in ``image (H, W, 3)`` uint8 RGB, as JSON-ready dicts, and the seconds they took
@@ -152,10 +152,13 @@ class Predictor:
             title: the figure's title.
             ground_truth: ``(obj_id, R (3, 3), t (3,))`` or ``(obj_id, R, t, visible)`` per
                 instance (:class:`e2e_segpose.visualize.TruthOutline`); hidden ones are dashed.
+                ``None``: not known (the oracle strategies then raise); an empty list: an image
+                without annotated instances (the oracle strategies then pose nothing).
             config: the fusion's thresholds (default: the authors').
 
         Raises:
-            ValueError: ``image`` is not such an array (the message gives the input's shape).
+            ValueError: ``image`` is not such an array (the message gives the input's shape), or
+                ``oracle`` / ``wpnp-oracle`` without ``ground_truth``.
         """
         import cv2
 
@@ -164,7 +167,7 @@ class Predictor:
         small = cv2.resize(image, self.input_size, interpolation=cv2.INTER_LINEAR)
         K_small = resize_intrinsics(self.K, self.input_size[0] / w, self.input_size[1] / h)
         ids = [o.obj_id for o in self.objects]
-        truth = [TruthOutline(*item) for item in ground_truth]
+        truth = [TruthOutline(*item) for item in ground_truth or ()]
         inference = infer(self.network, image_to_tensor(small)[None], self.device)
         output = inference.output
         [scored] = estimate_all(
@@ -175,7 +178,7 @@ class Predictor:
             [strategy],
             configs=[config],
             obj_ids=ids,
-            ground_truth=[truth] if truth else None,
+            ground_truth=None if ground_truth is None else [truth],
         )
         [[estimates]] = scored.poses.values()
         [fusion_seconds] = scored.seconds.values()

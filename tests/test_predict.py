@@ -49,6 +49,14 @@ def test_oracle_selects_with_the_ground_truth_given(predictor, objects):
     assert isinstance(poses, list)  # without the ground truth reaching the fusion: "oracle needs ground_truth"
 
 
+@pytest.mark.parametrize("strategy", ["oracle", "wpnp-oracle"])
+def test_oracle_strategies_pose_nothing_in_an_image_without_annotations(predictor, strategy):
+    image = np.full((96, 128, 3), 128, np.uint8)
+    assert predictor.predict(image, strategy, ground_truth=[]) == []
+    with pytest.raises(ValueError, match="ground_truth"):
+        predictor.predict(image, strategy)  # not given at all: refused, not an empty answer
+
+
 def _pose_panel(path) -> np.ndarray:
     """``(H, W/4, 3)`` the right quarter of a figure row: the pose panel and what lies under it."""
     pixels = np.asarray(Image.open(path).convert("RGB")).astype(int)
