@@ -250,7 +250,7 @@ IMAGES_PER_BATCH = 8
 def test_bench_wpnp_against_b10_per_object(benchmark, strategy_scene, strategy, images):
     output, kp3d = strategy_scene
     benchmark.group = f"wpnp-5-objects-{images}-images"
-    batch = type(output)(*(t.expand(images, *t.shape[1:]).contiguous() for t in vars(output).values()))
+    batch = output.images([0] * images)
     cameras = np.broadcast_to(CAMERA, (images, 3, 3)).copy()
     with torch.no_grad():
         if strategy == "detection":
