@@ -12,8 +12,8 @@ p). Use a split of its own, not the one the result is reported on::
     OMP_NUM_THREADS=1 python tools/wpnp_choice.py train/pretrained/demo.pt --data runs/choice --out docs/figures
 
 The timings share one process and one pass over the images, but ``wpnp``'s ratio to ``B-10`` is
-measured by ``tests/benchmarks/test_bench_wpnp.py``. A developer tool: it is not installed with
-the package.
+measured by ``tests/benchmarks/test_bench_pnp.py`` (groups ``wpnp-5-objects-*``). A developer
+tool: it is not installed with the package.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ GRID = (
     + [(kind, threshold, False, 0.0, 0, 1.0) for kind in ("huber", "cauchy") for threshold in (1.0, 2.0, 3.0, 5.0)]
     + [("cauchy", relative, True, 0.0, 0, 1.0) for relative in (0.03, 0.06, 0.12)]
     + [("cauchy", 2.0, False, floor, 0, 1.0) for floor in (0.3, 0.5)]
-    + [("cauchy", 2.0, False, 0.0, 20, 1.0), ("cauchy", 2.0, False, 0.0, 0, 4.0)]
+    + [("cauchy", 2.0, False, 0.0, top, 1.0) for top in (10, 20, 40, 80)]
+    + [("cauchy", 2.0, False, 0.0, 0, 4.0)]
 )
 """``(wpnp_kernel, wpnp_threshold, wpnp_adaptive, wpnp_min_confidence, wpnp_top, wpnp_weight_power)`` per row."""
 
