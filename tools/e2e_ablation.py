@@ -5,9 +5,11 @@ Scores the baseline checkpoint with ``B-10``, ``wpnp`` under least squares (``wp
 true keypoint errors: the headroom of better weights), and every fine-tuned checkpoint given with
 ``--run LABEL=CHECKPOINT`` (repeat a label for the seeds of one recipe) with ``B-10`` and
 ``wpnp``, all on one held-out split at the authors' thresholds. Each row: REP-5px, ADD-0.1d,
-posed instances, the median estimated-over-true depth, and the instances gained and lost by
+posed instances, the median estimated-over-true depth, the instances gained and lost by
 ADD-0.1d against the baseline's ``B-10`` on the same ground-truth instances, with McNemar's
-exact p. Writes ``OUT/e2e_ablation.csv`` and ``.md``; with ``--results FILE`` the table also
+exact p, and the share of the headroom (baseline ``B-10`` to ``wpnp-oracle``) the row closes; a
+second table averages each fine-tuning's ``wpnp`` rows over its seeds
+(``OUT/e2e_ablation_seeds.csv``). Writes ``OUT/e2e_ablation.csv`` and ``.md``; with ``--results FILE`` the table also
 replaces the ablation block of that file (``e2e_segpose.reports.comparison.ABLATION_MARKERS``;
 appended when it has none), which ``segpose compare`` keeps when it rewrites the page, so both
 share ``docs/results.md``::
@@ -65,6 +67,48 @@ def _row(label: str, strategy: str, scores: StrategyResults, reference: Strategy
     }
 
 
+def headroom_closed(add: float, start: float, bound: float) -> float | None:
+    """The share, %, of the gap from ``start`` (the baseline's B-10 ADD-0.1d) to ``bound`` (its
+    ``wpnp-oracle`` ADD-0.1d) that a row's ADD-0.1d ``add`` closes; ``None`` without a gap."""
+    if not bound > start:
+        return None
+    return round(100.0 * (add - start) / (bound - start), 1)
+
+
+def seed_summary(rows: list[dict], start: float, bound: float) -> list[dict]:
+    """One row per fine-tuning label: its ``wpnp`` rows (one per seed) averaged.
+
+    Args:
+        rows: the table's rows (``model``, ``strategy``, ``REP-5px``, ``ADD-0.1d``); those of
+            strategy ``wpnp`` whose model is not ``baseline`` are summarised, in order of first appearance.
+        start, bound: as :func:`headroom_closed` takes them.
+    """
+    by_label: dict[str, list[dict]] = {}
+    for row in rows:
+        if row["model"] != "baseline" and row["strategy"] == "wpnp":
+            by_label.setdefault(row["model"], []).append(row)
+    summary = []
+    for label, seeds in by_label.items():
+        add = sum(r["ADD-0.1d"] for r in seeds) / len(seeds)
+        summary.append(
+            {
+                "model": label,
+                "seeds": len(seeds),
+                "wpnp ADD-0.1d per seed": " / ".join(f"{r['ADD-0.1d']:g}" for r in seeds),
+                "wpnp ADD-0.1d mean": round(add, 2),
+                "wpnp REP-5px mean": round(sum(r["REP-5px"] for r in seeds) / len(seeds), 2),
+                "gain over baseline B-10": round(add - start, 2),
+                "headroom closed %": headroom_closed(add, start, bound),
+            }
+        )
+    return summary
+
+
+def _shown(row: dict) -> list:
+    """A row's values for the Markdown table (``-`` for a missing one)."""
+    return ["-" if value is None else value for value in row.values()]
+
+
 def _training(checkpoint: str) -> str:
     """The fine-tuning recipe's name, its seed and the epochs its history holds."""
     ckpt = load_checkpoint(checkpoint)
@@ -96,30 +140,46 @@ def main() -> None:
     plain, refined = _scored(args.baseline, dataset, [least_squares, robust], args.batch_size, strategies)
     reference = plain["B-10"]
     kernel = f"{robust.wpnp_kernel}, {robust.wpnp_threshold:g} px"
+    start = _row("baseline", "B-10", reference, reference, "-")
+    oracle = _row(
+        "baseline", "wpnp-oracle (true-error weights, least squares)", refined["wpnp-oracle"], reference, "-"
+    )
     rows = [
-        _row("baseline", "B-10", reference, reference, "-"),
+        start,
         _row("baseline", "wpnp (least squares)", plain["wpnp"], reference, "-"),
         _row("baseline", f"wpnp ({kernel})", refined["wpnp"], reference, "-"),
-        _row("baseline", "wpnp-oracle (true-error weights, least squares)", refined["wpnp-oracle"], reference, "-"),
+        oracle,
     ]
     for label, path in runs:
         [scores] = _scored(path, dataset, [robust], args.batch_size, ["B-10", "wpnp"])
         training = _training(path)
         rows += [_row(label, name, scores[name], reference, training) for name in ("B-10", "wpnp")]
 
+    gap = (start["ADD-0.1d"], oracle["ADD-0.1d"])
+    for row in rows:
+        row["headroom closed %"] = headroom_closed(row["ADD-0.1d"], *gap)
+    summary = seed_summary(rows, *gap)
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_csv(out / "e2e_ablation.csv", rows)
+    if summary:
+        atomic_write_csv(out / "e2e_ablation_seeds.csv", summary)
     command = "python tools/e2e_ablation.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     block = (
         "## Ablation\n\n"
         f"Held-out split `{args.split}` of `{args.data}` ({len(dataset)} images), authors' thresholds; baseline "
         f"`{args.baseline}`. REP-5px and ADD-0.1d in %, averaged over objects; gained / lost: instances right by "
         "ADD-0.1d in this row and wrong with the baseline's B-10, and the reverse, with McNemar's exact p; "
-        "wpnp of the fine-tuned rows with the default robust kernel.\n\n"
-        + markdown_table(list(rows[0]), [list(row.values()) for row in rows])
-        + f"\nProduced by:\n\n```bash\n{command}\n```\n"
+        "wpnp of the fine-tuned rows with the default robust kernel; headroom closed: the share of the gap "
+        "from the baseline's B-10 to its wpnp-oracle (the same refinement with true-error weights) that the "
+        "row's ADD-0.1d closes.\n\n" + markdown_table(list(rows[0]), [_shown(row) for row in rows])
     )
+    if summary:
+        block += "\nPer fine-tuning, its wpnp rows averaged over the seeds:\n\n" + markdown_table(
+            list(summary[0]), [_shown(row) for row in summary]
+        )
+    block += f"\nProduced by:\n\n```bash\n{command}\n```\n"
     (out / "e2e_ablation.md").write_text(block)
     if args.results is not None:
         results = Path(args.results)
