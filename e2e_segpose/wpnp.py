@@ -266,7 +266,8 @@ def refine_estimates(
         keypoints_3d: ``(K, N, 3)`` float64 class keypoints, metres.
         K: ``(3, 3)`` float64 camera of the image the keypoints are expressed in, or
             ``(len(estimates), 3, 3)``, one per estimate.
-        config: the fusion settings whose ``wpnp_*`` fields set the refinement (None: the defaults).
+        config: the fusion settings whose ``wpnp_*`` fields set the refinement, its iteration
+            cap included (None: the defaults).
         truth_2d: ``wpnp-oracle``: per estimate, the ``(N, 2)`` true keypoints (pixels) of its
             matched ground-truth instance, or None for an unmatched one; the candidates are then
             weighted by their true errors (:func:`truth_weights`) under least squares, whatever
@@ -300,6 +301,7 @@ def refine_estimates(
         "top": config.wpnp_top,
         "weight_power": config.wpnp_weight_power,
         "truth_2d": truth,
+        "max_iters": config.wpnp_max_iters,
     }
     with torch.inference_mode():  # only numpy leaves: no autograd bookkeeping (version counters, views)
         result = refine_poses(instances, kp3d, R0, t0, K, dtype=torch.float32, **settings)

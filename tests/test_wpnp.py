@@ -83,6 +83,18 @@ def test_refinement_keeps_the_start_where_the_weighted_pnp_does_not_converge():
     assert refine_estimates([], kp3d, K) == []
 
 
+def test_the_iteration_cap_reaches_the_solver_and_an_unfinished_solve_keeps_the_start():
+    scene, R, t, *_ = one_object_scene(np.random.default_rng(5))
+    [[instance]] = detect_instances(scene.output(), IMAGE_SIZE)
+    [[start]] = estimate_poses(scene.output(), BOX[None], CAMERA, IMAGE_SIZE, "B-10")
+    far = replace(start, t=start.t + np.array([0.004, -0.002, 0.01]))  # 1 cm too deep: more than one step away
+    kp3d, K = torch.from_numpy(BOX[None]), torch.from_numpy(CAMERA)
+    [capped] = refine_estimates([(far, instance)], kp3d, K, FusionConfig(wpnp_max_iters=1))
+    assert capped is far
+    [refined] = refine_estimates([(far, instance)], kp3d, K, FusionConfig())
+    assert _reprojection_error(refined.R, refined.t, R, t) < 0.2
+
+
 def test_stacking_padding_top_k_and_weight_normalisation_keep_gradients():
     output = with_gradients(one_object_scene(np.random.default_rng(4))[0].output())
     [[inst]] = detect_instances(output, IMAGE_SIZE)

@@ -2,7 +2,8 @@
 
 Runs a checkpoint once over a held-out split and scores ``B-10`` and ``wpnp`` under every
 setting of a grid of the refinement's ``FusionConfig`` fields (kernel, threshold, adaptive
-threshold, confidence floor), all at the authors' detection thresholds, and writes one row per
+threshold, confidence floor, candidates per keypoint, weight power, iteration cap), all at the
+authors' detection thresholds, and writes one row per
 setting to ``OUT/wpnp_choice.csv`` and ``OUT/wpnp_choice.md``: REP-5px, ADD-0.1d, posed instances,
 the median estimated-over-true depth, fusion ms per object (``wpnp``'s includes its ``B-10``
 start), and the paired comparison with ``B-10`` (instances gained and lost by ADD-0.1d, McNemar
@@ -32,15 +33,39 @@ from e2e_segpose.metrics import markdown_table, median_depth_ratio, paired_compa
 from e2e_segpose.reports.checkpoint_eval import evaluate_trained
 from e2e_segpose.trained import load_trained
 
-GRID = (
-    [("l2", 1.0, False, 0.0, 0, 1.0)]
-    + [(kind, threshold, False, 0.0, 0, 1.0) for kind in ("huber", "cauchy") for threshold in (1.0, 2.0, 3.0, 5.0)]
-    + [("cauchy", relative, True, 0.0, 0, 1.0) for relative in (0.03, 0.06, 0.12)]
-    + [("cauchy", 2.0, False, floor, 0, 1.0) for floor in (0.3, 0.5)]
-    + [("cauchy", 2.0, False, 0.0, top, 1.0) for top in (10, 20, 40, 80)]
-    + [("cauchy", 2.0, False, 0.0, 0, 4.0)]
+GRID: list[dict] = (
+    [{"wpnp_kernel": "l2"}]
+    + [
+        {"wpnp_kernel": kind, "wpnp_threshold": threshold}
+        for kind in ("huber", "cauchy")
+        for threshold in (1.0, 2.0, 3.0, 5.0)
+    ]
+    + [{"wpnp_threshold": relative, "wpnp_adaptive": True} for relative in (0.03, 0.06, 0.12)]
+    + [{"wpnp_min_confidence": floor} for floor in (0.3, 0.5)]
+    + [{"wpnp_top": top} for top in (10, 20, 40, 80)]
+    + [{"wpnp_weight_power": 4.0}]
+    + [{"wpnp_max_iters": iters} for iters in (10, 15, 30, 50)]
 )
-"""``(wpnp_kernel, wpnp_threshold, wpnp_adaptive, wpnp_min_confidence, wpnp_top, wpnp_weight_power)`` per row."""
+"""Per row, the ``FusionConfig`` fields that differ from the defaults (Cauchy at 2 px, every candidate,
+weights the confidences, :data:`COLUMNS`)."""
+COLUMNS = {
+    "kernel": "wpnp_kernel",
+    "threshold": "wpnp_threshold",
+    "adaptive": "wpnp_adaptive",
+    "min confidence": "wpnp_min_confidence",
+    "top": "wpnp_top",
+    "power": "wpnp_weight_power",
+    "max iters": "wpnp_max_iters",
+}
+"""The table's setting columns and the ``FusionConfig`` field each shows."""
+
+
+def _settings(config: FusionConfig) -> dict:
+    """The row's :data:`COLUMNS` (no threshold under least squares, which has none)."""
+    settings = {column: getattr(config, field) for column, field in COLUMNS.items()}
+    if config.wpnp_kernel == "l2":
+        settings["threshold"] = "-"
+    return settings
 
 
 def main() -> None:
@@ -55,26 +80,19 @@ def main() -> None:
     torch.manual_seed(0)
     dataset = BopDataset(args.data, args.split)
     trained = load_trained(args.checkpoint, dataset.objects, device="cpu")
-    base = FusionConfig()
-    fields = ("wpnp_kernel", "wpnp_threshold", "wpnp_adaptive", "wpnp_min_confidence", "wpnp_top", "wpnp_weight_power")
-    configs = [replace(base, **dict(zip(fields, row))) for row in GRID]
+    configs = [replace(FusionConfig(), **row) for row in GRID]
     samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size)
     evaluations = evaluate_trained(
         trained, samples, strategies=["B-10", "wpnp"], configs=configs, batch_size=args.batch_size
     )
     rows = []
-    for (kind, threshold, adaptive, floor, top, power), evaluation in zip(GRID, evaluations):
+    for config, evaluation in zip(configs, evaluations):
         start, refined = evaluation.strategies["B-10"], evaluation.strategies["wpnp"]
         paired = paired_comparison(start.results, refined.results)
         average = results_table(refined.results).average
         rows.append(
             {
-                "kernel": kind,
-                "threshold": threshold,
-                "adaptive": adaptive,
-                "min confidence": floor,
-                "top": top,
-                "power": power,
+                **_settings(config),
                 "REP-5px": round(average.rep_5px, 2),
                 "ADD-0.1d": round(average.add_01d, 2),
                 "B-10 REP-5px": round(results_table(start.results).average.rep_5px, 2),

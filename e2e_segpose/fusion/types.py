@@ -57,6 +57,8 @@ class FusionConfig:
         wpnp_min_confidence: ``wpnp`` candidates with a lower confidence get weight 0.
         wpnp_top: per keypoint, only its ``wpnp_top`` most confident candidates (0: all).
         wpnp_weight_power: the weights are the confidences to this power (then normalised).
+        wpnp_max_iters: Levenberg-Marquardt iterations of the refinement; an instance whose
+            solve has not converged by then keeps its RANSAC pose.
     """
 
     class_threshold: float = 0.3
@@ -74,6 +76,7 @@ class FusionConfig:
     wpnp_min_confidence: float = 0.0
     wpnp_top: int = 0
     wpnp_weight_power: float = 1.0
+    wpnp_max_iters: int = 20
 
     def __post_init__(self) -> None:
         for name in ("class_threshold", "conf_threshold", "min_cell_prob", "wpnp_min_confidence"):
@@ -102,6 +105,9 @@ class FusionConfig:
             raise ValueError(f"wpnp_top must be an int >= 0 (0: every candidate), got {self.wpnp_top!r}")
         if not self.wpnp_weight_power > 0:
             raise ValueError(f"wpnp_weight_power must be > 0, got {self.wpnp_weight_power}")
+        iters = self.wpnp_max_iters
+        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 1:
+            raise ValueError(f"wpnp_max_iters must be an int >= 1, got {iters!r}")
 
     @property
     def wpnp_robust(self) -> RobustKernel | None:

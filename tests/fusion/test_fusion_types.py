@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
+from pathlib import Path
+
 import pytest
 
 from e2e_segpose.fusion.types import FusionConfig, Strategy, parse_strategy
@@ -42,6 +46,22 @@ def test_settings_are_checked_and_name_what_detection_reads():
         for bad in (7.0, -0.1, float("nan")):
             with pytest.raises(ValueError, match=name):
                 FusionConfig(**{name: bad})
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="wpnp_max_iters"):
+            FusionConfig(wpnp_max_iters=bad)
     # the keypoint-confidence threshold and the RANSAC settings do not change the instances
     assert FusionConfig(conf_threshold=0.0, ransac_iterations=5).detection == FusionConfig().detection
     assert FusionConfig(class_threshold=0.1).detection != FusionConfig().detection
+
+
+def test_the_settings_table_of_the_fusion_doc_gives_every_field_with_its_default():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "fusion.md").read_text()
+    table = doc.split("## Settings (`FusionConfig`)", 1)[1].split("\n## ", 1)[0]
+    documented = {}
+    for line in table.splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        names = re.findall(r"`(\w+)`", cells[0])
+        if names and len(cells) >= 2:
+            documented.update(zip(names, (value.strip().strip('"') for value in cells[1].split(","))))
+    defaults = {field.name: str(field.default) for field in dataclasses.fields(FusionConfig)}
+    assert documented == defaults
