@@ -44,7 +44,7 @@ GRID: list[dict] = (
     + [{"wpnp_min_confidence": floor} for floor in (0.3, 0.5)]
     + [{"wpnp_top": top} for top in (10, 20, 40, 80)]
     + [{"wpnp_weight_power": 4.0}]
-    + [{"wpnp_max_iters": iters} for iters in (10, 15, 30, 50)]
+    + [{"wpnp_max_iters": iters} for iters in (10, 15, 20, 30)]
 )
 """Per row, the ``FusionConfig`` fields that differ from the defaults (Cauchy at 2 px, every candidate,
 weights the confidences, :data:`COLUMNS`)."""

@@ -76,7 +76,7 @@ class FusionConfig:
     wpnp_min_confidence: float = 0.0
     wpnp_top: int = 0
     wpnp_weight_power: float = 1.0
-    wpnp_max_iters: int = 20
+    wpnp_max_iters: int = 50
 
     def __post_init__(self) -> None:
         for name in ("class_threshold", "conf_threshold", "min_cell_prob", "wpnp_min_confidence"):
