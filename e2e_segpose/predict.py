@@ -153,7 +153,8 @@ class Predictor:
             ground_truth: ``(obj_id, R (3, 3), t (3,))`` or ``(obj_id, R, t, visible)`` per
                 instance (:class:`e2e_segpose.visualize.TruthOutline`); hidden ones are dashed.
                 ``None``: not known (the oracle strategies then raise); an empty list: an image
-                without annotated instances (the oracle strategies then pose nothing).
+                without annotated instances (``oracle`` then poses nothing, ``wpnp-oracle``
+                keeps the B-10 poses unrefined).
             config: the fusion's thresholds (default: the authors').
 
         Raises:

@@ -94,6 +94,14 @@ def test_oracle_ignores_misleading_confidences_and_needs_ground_truth(rng):
         estimate_poses(out, BOX[None], CAMERA, IMAGE_SIZE, "oracle", ground_truth=[[], []])
 
 
+def test_an_empty_ground_truth_leaves_the_oracle_nothing_to_select_and_wpnp_oracle_its_start(rng):
+    out = one_object_scene(rng)[0].output()
+    [[start]] = estimate_poses(out, BOX[None], CAMERA, IMAGE_SIZE, "B-10")  # there is an instance
+    assert estimate_poses(out, BOX[None], CAMERA, IMAGE_SIZE, "oracle", ground_truth=[[]]) == [[]]
+    [[kept]] = estimate_poses(out, BOX[None], CAMERA, IMAGE_SIZE, "wpnp-oracle", ground_truth=[[]])
+    assert np.array_equal(kept.R, start.R) and np.array_equal(kept.t, start.t)  # unmatched: not refined
+
+
 def two_cans(rng):
     """Two instances of class 1, left and right in the image."""
     scene = SyntheticOutput(1, len(BOX))

@@ -50,11 +50,20 @@ def test_oracle_selects_with_the_ground_truth_given(predictor, objects):
 
 
 @pytest.mark.parametrize("strategy", ["oracle", "wpnp-oracle"])
-def test_oracle_strategies_pose_nothing_in_an_image_without_annotations(predictor, strategy):
+def test_an_empty_ground_truth_reaches_the_fusion_as_an_image_without_instances(predictor, strategy, monkeypatch):
+    """``[]``: an image without annotated instances (``test_estimate.py`` checks what the oracle
+    strategies then give); ``None``: not known, which they refuse."""
+    import e2e_segpose.predict as module
+
+    seen = []
+    real = module.estimate_all
+    monkeypatch.setattr(module, "estimate_all", lambda *a, **k: seen.append(k["ground_truth"]) or real(*a, **k))
     image = np.full((96, 128, 3), 128, np.uint8)
     assert predictor.predict(image, strategy, ground_truth=[]) == []
+    assert seen == [[[]]]
     with pytest.raises(ValueError, match="ground_truth"):
         predictor.predict(image, strategy)  # not given at all: refused, not an empty answer
+    assert seen[-1] is None
 
 
 def _pose_panel(path) -> np.ndarray:

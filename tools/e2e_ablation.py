@@ -9,10 +9,11 @@ posed instances, the median estimated-over-true depth, the instances gained and 
 ADD-0.1d against the baseline's ``B-10`` on the same ground-truth instances, with McNemar's
 exact p, and the share of the headroom (baseline ``B-10`` to ``wpnp-oracle``) the row closes; a
 second table averages each fine-tuning's ``wpnp`` rows over its seeds
-(``OUT/e2e_ablation_seeds.csv``). Writes ``OUT/e2e_ablation.csv`` and ``.md``; with ``--results FILE`` the table also
-replaces the ablation block of that file (``e2e_segpose.reports.comparison.ABLATION_MARKERS``;
-appended when it has none), which ``segpose compare`` keeps when it rewrites the page, so both
-share ``docs/results.md``::
+(``OUT/e2e_ablation_seeds.csv``, written when a ``--run`` is given). Writes
+``OUT/e2e_ablation.csv`` and ``.md``; with ``--results FILE`` the tables also replace the
+ablation block of that file (``e2e_segpose.reports.comparison.ABLATION_MARKERS``; appended when
+it has none), which ``segpose compare`` keeps when it rewrites the page, so both share
+``docs/results.md``::
 
     OMP_NUM_THREADS=1 python tools/e2e_ablation.py --baseline demo_out/train/checkpoint.pt \\
         --data demo_out/data --run "today's recipe=runs/ft_short_l2/checkpoint.pt" \\

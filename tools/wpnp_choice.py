@@ -47,7 +47,7 @@ GRID: list[dict] = (
     + [{"wpnp_max_iters": iters} for iters in (10, 15, 20, 30)]
 )
 """Per row, the ``FusionConfig`` fields that differ from the defaults (Cauchy at 2 px, every candidate,
-weights the confidences, :data:`COLUMNS`)."""
+weights the confidences, 50 iterations); the table shows them in :data:`COLUMNS`."""
 COLUMNS = {
     "kernel": "wpnp_kernel",
     "threshold": "wpnp_threshold",

@@ -29,6 +29,12 @@ __all__ = [
 ]
 
 
+def _check_count(name: str, value: object, minimum: int, note: str = "") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is an int (not a bool) of at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}{note}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     """Thresholds of the fusion; the defaults are the authors' (``docs/fusion.md``).
@@ -101,13 +107,10 @@ class FusionConfig:
             RobustKernel("huber", self.wpnp_threshold, self.wpnp_adaptive)
         except ValueError as error:
             raise ValueError(f"wpnp_threshold / wpnp_adaptive: {error}") from None
-        if isinstance(self.wpnp_top, bool) or not isinstance(self.wpnp_top, int) or self.wpnp_top < 0:
-            raise ValueError(f"wpnp_top must be an int >= 0 (0: every candidate), got {self.wpnp_top!r}")
+        _check_count("wpnp_top", self.wpnp_top, 0, " (0: every candidate)")
         if not self.wpnp_weight_power > 0:
             raise ValueError(f"wpnp_weight_power must be > 0, got {self.wpnp_weight_power}")
-        iters = self.wpnp_max_iters
-        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 1:
-            raise ValueError(f"wpnp_max_iters must be an int >= 1, got {iters!r}")
+        _check_count("wpnp_max_iters", self.wpnp_max_iters, 1)
 
     @property
     def wpnp_robust(self) -> RobustKernel | None:

@@ -62,6 +62,8 @@ def test_the_settings_table_of_the_fusion_doc_gives_every_field_with_its_default
         cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
         names = re.findall(r"`(\w+)`", cells[0])
         if names and len(cells) >= 2:
-            documented.update(zip(names, (value.strip().strip('"') for value in cells[1].split(","))))
+            values = [value.strip().strip('"') for value in cells[1].split(",")]
+            assert len(values) == len(names), line
+            documented.update(zip(names, values))
     defaults = {field.name: str(field.default) for field in dataclasses.fields(FusionConfig)}
     assert documented == defaults
