@@ -36,7 +36,7 @@ import typing
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-__all__ = ["Recipe", "ModelConfig", "DataConfig", "OptimConfig", "LossConfig", "check_field_types"]
+__all__ = ["Recipe", "ModelConfig", "DataConfig", "OptimConfig", "LossConfig", "check_field_types", "check_count"]
 
 OPTIMIZERS = ("sgd", "adam")
 """``sgd`` (the paper's: momentum and weight decay) or ``adam`` (momentum = beta1; CPU demos)."""
@@ -124,6 +124,18 @@ def check_field_types(config: Any, where: str) -> None:
         except _Mismatch:
             raise ValueError(f"{where} {f.name} must be {_describe(hints[f.name])}, got {value!r}") from None
         object.__setattr__(config, f.name, conformed)
+
+
+def check_count(name: str, value: object, minimum: int = 1, note: str = "") -> int:
+    """``value`` if it is an int (not a bool) of at least ``minimum``: a count or an iteration cap.
+
+    Raises:
+        ValueError: naming ``name`` and the value, with ``note`` after the bound
+            (``wpnp_top must be an int >= 0 (0: every candidate), got -1``).
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}{note}, got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)

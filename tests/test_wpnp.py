@@ -15,6 +15,7 @@ from e2e_segpose.fusion.types import FusionConfig
 from e2e_segpose.geometry import project_points
 from e2e_segpose.layers import RobustKernel, weighted_pnp
 from e2e_segpose.wpnp import (
+    ORACLE_SCALE_PX,
     candidate_problem,
     normalise_weights,
     pnp_concentration,
@@ -328,5 +329,5 @@ def test_truth_weights_are_exp_of_the_error_over_the_scale_and_leave_padding_out
     _, _, weight = candidate_problem([inst, small], kp3d, truth_2d=exact)
     assert (weight[1, :, 3:] == 0).all() and (weight[1, :, :3] > 0).all()
     errors = (x2d[0] - exact[0, :, None]).norm(dim=-1)
-    expected = torch.exp(-errors / 2.0)  # the best candidate's error is 0: no shift
+    expected = torch.exp(-errors / ORACLE_SCALE_PX)  # the best candidate's error is 0: no shift
     torch.testing.assert_close(weight[0], expected / expected.mean())

@@ -20,7 +20,6 @@ tool: it is not installed with the package.
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -80,7 +79,7 @@ def main() -> None:
     torch.manual_seed(0)
     dataset = BopDataset(args.data, args.split)
     trained = load_trained(args.checkpoint, dataset.objects, device="cpu")
-    configs = [replace(FusionConfig(), **row) for row in GRID]
+    configs = [FusionConfig(**row) for row in GRID]
     samples = SizeCheckedSamples(dataset, trained.recipe.data.image_size)
     evaluations = evaluate_trained(
         trained, samples, strategies=["B-10", "wpnp"], configs=configs, batch_size=args.batch_size

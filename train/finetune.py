@@ -56,7 +56,7 @@ from e2e_segpose.losses import pose_loss, reprojection_pose_loss
 from e2e_segpose.model import SegPoseNet, SegPoseOutput, load_checkpoint
 from e2e_segpose.model.checkpoint import Checkpoint, ObjectRecord
 from e2e_segpose.objects import ObjectModel
-from e2e_segpose.recipe import Recipe
+from e2e_segpose.recipe import Recipe, check_count
 from e2e_segpose.symmetry import canonical_poses
 from e2e_segpose.train.baseline import (
     epoch_loader,
@@ -136,10 +136,8 @@ class E2EConfig:
                 raise ValueError(f"[e2e] {name} must be a positive number, got {getattr(self, name)!r}")
         if not (_number(self.init_conf_threshold) and 0 <= self.init_conf_threshold <= 1):
             raise ValueError(f"[e2e] init_conf_threshold is a probability in [0, 1], got {self.init_conf_threshold!r}")
-        for name, least in (("min_cells", 1), ("num_points", 1), ("max_iters", 1), ("kl_samples", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ValueError(f"[e2e] {name} must be an int >= {least}, got {value!r}")
+        for name in ("min_cells", "num_points", "max_iters", "kl_samples"):
+            check_count(f"[e2e] {name}", getattr(self, name))
         try:
             strategy = parse_strategy(self.init_strategy)
         except (ValueError, TypeError):

@@ -16,6 +16,7 @@ import torch
 from e2e_segpose.fusion.strategies import STRATEGY_FORMS, Strategy, parse_strategy  # re-exported for the stages
 from e2e_segpose.layers import RobustKernel
 from e2e_segpose.layers.robust import KERNELS
+from e2e_segpose.recipe import check_count
 
 __all__ = [
     "STRATEGY_FORMS",
@@ -27,12 +28,6 @@ __all__ = [
     "PnPSolution",
     "PoseEstimate",
 ]
-
-
-def _check_count(name: str, value: object, minimum: int, note: str = "") -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is an int (not a bool) of at least ``minimum``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}{note}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -107,10 +102,10 @@ class FusionConfig:
             RobustKernel("huber", self.wpnp_threshold, self.wpnp_adaptive)
         except ValueError as error:
             raise ValueError(f"wpnp_threshold / wpnp_adaptive: {error}") from None
-        _check_count("wpnp_top", self.wpnp_top, 0, " (0: every candidate)")
+        check_count("wpnp_top", self.wpnp_top, 0, " (0: every candidate)")
         if not self.wpnp_weight_power > 0:
             raise ValueError(f"wpnp_weight_power must be > 0, got {self.wpnp_weight_power}")
-        _check_count("wpnp_max_iters", self.wpnp_max_iters, 1)
+        check_count("wpnp_max_iters", self.wpnp_max_iters)
 
     @property
     def wpnp_robust(self) -> RobustKernel | None:

@@ -27,6 +27,7 @@ from e2e_segpose.model.darknet import ENCODERS, DarknetEncoder, EncoderSpec
 from e2e_segpose.model.decoder import DecoderStream
 from e2e_segpose.model.inference import inference_copy
 from e2e_segpose.model.output import SegPoseOutput
+from e2e_segpose.recipe import check_count
 
 __all__ = [
     "SegPoseNet",
@@ -78,12 +79,6 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
 """The backbones ``SegPoseNet(backbone=...)`` accepts."""
 
 
-def _check_count(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return value
-
-
 def split_regression(reg: torch.Tensor, num_keypoints: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Split raw regression channels into confidence logits and offsets.
 
@@ -125,8 +120,8 @@ class SegPoseNet(nn.Module):
         self, num_objects: int, num_keypoints: int = 8, backbone: str = "darknet53", pnp_weights: bool = False
     ) -> None:
         super().__init__()
-        self.num_objects = _check_count("num_objects", num_objects)
-        self.num_keypoints = _check_count("num_keypoints", num_keypoints)
+        self.num_objects = check_count("num_objects", num_objects)
+        self.num_keypoints = check_count("num_keypoints", num_keypoints)
         if backbone not in BACKBONE_SPECS:
             raise ValueError(f"backbone must be one of {sorted(BACKBONE_SPECS)}, got {backbone!r}")
         self.backbone = backbone
